@@ -1,0 +1,76 @@
+"""The one figure command: ``python -m paper_figures [names...] [options]``.
+
+Examples
+--------
+``python -m paper_figures``                    every registered figure, paper scale
+``python -m paper_figures fig3 --scale quick`` one figure at CI scale
+``python -m paper_figures fig3 --plot-only``   re-plot from the cached ``.npz``
+
+Names are case-insensitive and leading zeros are ignored (``fig03`` = ``fig3``).
+Exit code 2 for an unknown name (or any other usage error).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import sys
+import time
+from pathlib import Path
+
+# name -> module with run(scale, out_dir, plot_only) -> list[Path].
+# A new figure or table is one line here, in paper order.
+FIGURES: dict[str, str] = {
+    "fig3": "paper_figures.fig03_example1",
+}
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+
+
+def canonical_name(name: str) -> str:
+    """Normalise a figure name: lower case, no leading zeros (``Fig03`` -> ``fig3``)."""
+    match = re.fullmatch(r"([a-z]+)0*(\d+)(.*)", name.strip().lower())
+    if match is None:
+        return name.strip().lower()
+    prefix, number, rest = match.groups()
+    return f"{prefix}{int(number)}{rest}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m paper_figures",
+        description="Regenerate the paper's figures and tables.",
+        epilog="known figures: " + ", ".join(FIGURES),
+    )
+    parser.add_argument("names", nargs="*",
+                        help="figures to make (default: all), e.g. fig3 or fig03")
+    parser.add_argument("--scale", choices=("quick", "paper"), default="paper",
+                        help="'quick' for CI, 'paper' for the paper's settings")
+    parser.add_argument("--plot-only", action="store_true",
+                        help="re-plot from cached results without recomputing")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help=f"output folder (default: {DEFAULT_OUT})")
+    args = parser.parse_args(argv)
+
+    names = [canonical_name(n) for n in args.names] or list(FIGURES)
+    unknown = [raw for raw, n in zip(args.names, names) if n not in FIGURES]
+    if unknown:
+        parser.error(f"unknown figure name(s): {', '.join(unknown)}; "
+                     f"known figures: {', '.join(FIGURES)}")  # exits with code 2
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in dict.fromkeys(names):  # drop duplicates, keep order
+        module = importlib.import_module(FIGURES[name])
+        print(f"[{name}] {FIGURES[name]} (scale={args.scale}"
+              f"{', plot only' if args.plot_only else ''}) ...", flush=True)
+        start = time.perf_counter()
+        written = module.run(args.scale, args.out, plot_only=args.plot_only)
+        elapsed = time.perf_counter() - start
+        print(f"[{name}] done in {elapsed:.1f} s, wrote:", flush=True)
+        for path in written:
+            print(f"    {path}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""Fig 3: Example 1, loss of contraction under a nonlinear Youla controller.
+
+Spec section 1.3. Plant state x of Example 1 (``youla_ref.systems.example1``)
+for two initial conditions, a = (x0, xhat0) = (-1, 0) solid and b = (0, -1)
+dashed, under the constant disturbances w = 2 (green, drawn first) and w = 0
+(orange). With w = 2, a settles on a period-3 cycle while b converges to a
+fixed point: the closed loop is neither contracting nor Lipschitz.
+
+There is no training and no randomness, so ``--scale`` changes nothing here. The
+trajectories are still cached as ``fig03_example1.npz`` so that ``--plot-only``
+works as for every other figure.
+
+Run with ``python -m paper_figures fig3`` (or ``python -m paper_figures.fig03_example1``).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from paper_figures.style import WONG, new_figure, save_figure, units
+from youla_ref.systems import example1
+
+NAME = "fig03_example1"
+DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+
+# Spec 1.3, sizes in the authors' units (0.75 pt): 400 x 200 units = 300 x 150 pt.
+SIZE_UNITS = (400, 200)
+LINE_WIDTH_UNITS = 1.5
+COLOURS = {2.0: WONG[3], 0.0: WONG[2]}  # w = 2 bluish green, w = 0 orange
+
+
+def compute() -> dict[str, np.ndarray]:
+    """Simulate Example 1 for every disturbance of Fig 3.
+
+    Returns
+    -------
+    dict
+        ``w`` of shape (n_cases,), the constant disturbances in drawing order;
+        ``x`` and ``xhat`` of shape (n_cases, n_samples, 2), the plant and
+        observer states, last axis (trajectory a, trajectory b);
+        ``ics`` of shape (2, 2), rows (x0, xhat0) of a and b.
+    """
+    ics = (example1.IC_A, example1.IC_B)
+    trajectories = [example1.simulate(w, ics) for w in example1.DISTURBANCES]
+    return {
+        "w": np.array(example1.DISTURBANCES),
+        "x": np.stack([tr.x[:, 0, :] for tr in trajectories]),        # (cases, 25, 2)
+        "xhat": np.stack([tr.xhat[:, 0, :] for tr in trajectories]),  # (cases, 25, 2)
+        "ics": np.array(ics),
+    }
+
+
+def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
+    """Draw Fig 3 from ``compute()``'s results and save it as PDF and PNG."""
+    fig, ax = new_figure(*SIZE_UNITS)
+    n_samples = results["x"].shape[1]
+    samples = np.arange(1, n_samples + 1)  # the authors' 1-based sample index
+    line_width = units(LINE_WIDTH_UNITS)
+    for w, x in zip(results["w"], results["x"]):
+        colour = COLOURS[float(w)]
+        label = rf"$w = {w:g}$"
+        ax.plot(samples, x[:, 0], color=colour, linewidth=line_width, linestyle="-",
+                label=label)
+        ax.plot(samples, x[:, 1], color=colour, linewidth=line_width, linestyle="--")
+    ax.set_xlabel("Time samples")
+    ax.set_ylabel("States")
+    ax.set_xlim(1, n_samples)
+    ax.set_ylim(-14, 10)
+    ax.grid(True)
+    ax.legend(loc="lower right")  # one entry per case: the solid line carries the label
+    return save_figure(fig, out_dir, NAME)
+
+
+def run(scale: str = "paper", out_dir: Path | str = DEFAULT_OUT,
+        plot_only: bool = False) -> list[Path]:
+    """Compute (or load) the results and draw Fig 3.
+
+    Parameters
+    ----------
+    scale : {"quick", "paper"}
+        Accepted for the common interface; this figure is the same at both.
+    out_dir : Path
+        Folder for the figure files and the results cache.
+    plot_only : bool
+        Re-plot from ``<out_dir>/fig03_example1.npz`` without simulating.
+
+    Returns
+    -------
+    list of Path
+        Files written: the results cache (unless ``plot_only``), PDF, PNG.
+    """
+    if scale not in ("quick", "paper"):
+        raise ValueError(f"scale must be 'quick' or 'paper', got {scale!r}")
+    out_dir = Path(out_dir)
+    cache = out_dir / f"{NAME}.npz"
+    written: list[Path] = []
+    if plot_only:
+        if not cache.exists():
+            raise FileNotFoundError(f"{cache} not found: run without --plot-only first")
+        with np.load(cache) as data:
+            results = {key: data[key] for key in data.files}
+    else:
+        results = compute()
+        out_dir.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, **results)
+        written.append(cache)
+    return written + plot(results, out_dir)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scale", choices=("quick", "paper"), default="paper")
+    parser.add_argument("--plot-only", action="store_true")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    for path in run(args.scale, args.out, args.plot_only):
+        print(path)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""Example 1 (Fig 3): the deterministic numbers of spec 1.2 and 1.4, the closed-
+loop step's conventions, and the figure command.
+
+The w = 2 limits are rational: the period-3 cycle of trajectory a is
+x = (309, -45, -457)/49 = (6.3061, -0.9184, -9.3265) and trajectory b's fixed
+point is x = -13/9 = -1.4444 with xhat = -25/9 = -2.7778. After the 24 updates of
+Fig 3 both are within 1e-3 of them.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from youla_ref.closed_loop import YoulaState, simulate_youla, youla_step
+from youla_ref.systems import example1
+
+REPO = Path(__file__).resolve().parents[1]
+CYCLE_A = np.array([6.306, -0.918, -9.327])  # spec 1.2, w = 2, trajectory a
+FIXED_B = (-1.444, -2.778)                  # spec 1.2, w = 2, trajectory b: (x, xhat)
+
+
+def _matches_some_rotation(values: np.ndarray, cycle: np.ndarray, atol: float) -> bool:
+    return any(np.allclose(values, np.roll(cycle, k), atol=atol, rtol=0)
+               for k in range(len(cycle)))
+
+
+def test_shapes_are_time_first_with_batch_last():
+    tr = example1.simulate(2.0)
+    assert tr.x.shape == (25, 1, 2) and tr.xhat.shape == (25, 1, 2)
+    assert tr.u.shape == (24, 1, 2) and tr.ytilde.shape == (24, 1, 2)
+    assert tr.s.shape == (25, 0, 2) and tr.q.shape == (25, 0, 2)
+    np.testing.assert_array_equal(tr.x[0, 0], [-1.0, 0.0])   # ICs a, b
+    np.testing.assert_array_equal(tr.xhat[0, 0], [0.0, -1.0])
+
+
+def test_w0_first_values_exact_and_convergence_to_zero():
+    tr = example1.simulate(0.0)
+    a, b = tr.x[:, 0, 0], tr.x[:, 0, 1]
+    np.testing.assert_array_equal(a[:3], [-1.0, 0.5, 0.25])
+    np.testing.assert_array_equal(b[:4], [0.0, -2.5, 1.25, 0.625])
+    assert np.max(np.abs(tr.x[-1])) < 1e-5
+    assert np.max(np.abs(tr.xhat[-1])) < 1e-5
+
+
+def test_w2_trajectory_a_period3_cycle():
+    x_a = example1.simulate(2.0).x[:, 0, 0]
+    last = x_a[-3:]
+    assert _matches_some_rotation(last, CYCLE_A, atol=1e-3), last
+    # Exactly periodic in the limit: a longer run repeats with period 3 to 1e-9.
+    long_a = example1.simulate(2.0, n_samples=400).x[:, 0, 0]
+    np.testing.assert_allclose(long_a[-3:], long_a[-6:-3], atol=1e-9, rtol=0)
+    assert _matches_some_rotation(long_a[-3:], np.array([309, -45, -457]) / 49, atol=1e-9)
+
+
+def test_w2_trajectory_b_fixed_point():
+    tr = example1.simulate(2.0)
+    x_b, xhat_b = tr.x[:, 0, 1], tr.xhat[:, 0, 1]
+    assert abs(x_b[-1] - FIXED_B[0]) < 1e-3
+    assert abs(xhat_b[-1] - FIXED_B[1]) < 1e-3
+    # Not contracting: a and b stay apart under the same disturbance.
+    assert np.max(np.abs(tr.x[-3:, 0, 0] - tr.x[-3:, 0, 1])) > 1.0
+
+
+def test_step_uses_old_values_on_both_lines():
+    # One step by hand (spec 1.2): u = Q(x - xhat), x+ = 0.5|x| + u + w,
+    # xhat+ = 0.5|xhat| + u, all from the step-t values.
+    rng = np.random.default_rng(0)
+    x, xhat, w = rng.normal(size=(3, 1, 7)) * 3
+    state = YoulaState(x, xhat, np.zeros((0, 7)), np.zeros((0, 7)))
+    nxt, sig = youla_step(example1.PLANT, example1.OBSERVER, example1.BASE,
+                          example1.YOULA, state, w)
+    u = np.minimum(2.5 - 5 * (x - xhat), 0)
+    np.testing.assert_allclose(sig.u, u, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(nxt.x, 0.5 * np.abs(x) + u + w, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(nxt.xhat, 0.5 * np.abs(xhat) + u, rtol=0, atol=1e-15)
+
+
+def test_measurement_noise_variant():
+    # Spec 1.4: v = 0 converges to 0; v = 1 oscillates between -1.2 and 0.6,
+    # a and b out of phase.
+    quiet = example1.simulate_noisy(0.0)
+    assert np.max(np.abs(quiet.x[-1])) < 1e-5
+    x = example1.simulate_noisy(1.0).x[:, 0, :]  # (25, 2)
+    for last_two in (x[-2:, 0], x[-2:, 1]):
+        assert np.allclose(sorted(last_two), [-1.2, 0.6], atol=1e-3, rtol=0)
+    assert abs(x[-1, 0] - x[-1, 1]) > 1.7  # out of phase: one low, one high
+
+
+def test_simulate_youla_vector_state_linear_case():
+    # General shapes: a 2-state LTI plant, an open-loop observer copy (L = 0), the
+    # base controller uhat = -K s with s its own copy of xhat, and Q = 0; the loop
+    # must equal the hand-written recursion.
+    from youla_ref.closed_loop import BaseController, Observer, Plant, memoryless_youla
+    rng = np.random.default_rng(1)
+    A = 0.5 * rng.normal(size=(2, 2))
+    B = rng.normal(size=(2, 1))
+    C = rng.normal(size=(1, 2))
+    K = rng.normal(size=(1, 2))
+    plant = Plant(f=lambda x, eta, u: A @ x + B @ u, h=lambda x: C @ x, nx=2, nu=1, ny=1)
+    observer = Observer(f_o=lambda xh, eta, u, y: A @ xh + B @ u, h_o=lambda xh: C @ xh,
+                        nxhat=2)
+    base = BaseController(f_b=lambda s, eta, u, y: A @ s + B @ u,
+                          k=lambda s, eta, y: -K @ s, ns=2)
+    youla = memoryless_youla(lambda ytilde: np.zeros((1, ytilde.shape[-1])))
+    T, batch = 6, 3
+    x0, xh0 = rng.normal(size=(2, 2, batch))
+    W = rng.normal(size=(T, 2, batch))
+    tr = simulate_youla(plant, observer, base, youla, x0, xh0, W, s0=xh0)
+    x, xh = x0, xh0
+    for t in range(T):
+        u = -K @ xh
+        x, xh = A @ x + B @ u + W[t], A @ xh + B @ u
+        np.testing.assert_allclose(tr.x[t + 1], x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tr.xhat[t + 1], xh, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.s, tr.xhat, rtol=0, atol=1e-12)
+    assert tr.u.shape == (T, 1, batch) and tr.y.shape == (T, 1, batch)
+
+
+# ------------------------------------------------------------------ figure and CLI
+
+def test_figure_renders_and_replots_from_cache(tmp_path):
+    from paper_figures import fig03_example1
+
+    written = fig03_example1.run("quick", tmp_path)
+    by_suffix = {p.suffix: p for p in written}
+    assert set(by_suffix) == {".npz", ".pdf", ".png"}
+    for path in written:
+        assert path.parent == tmp_path and path.stat().st_size > 0
+    assert by_suffix[".png"].stat().st_size < 300_000
+
+    # --plot-only reads the cache: a doctored cache must change the picture.
+    with np.load(by_suffix[".npz"]) as data:
+        cached = {k: data[k] for k in data.files}
+    np.testing.assert_array_equal(cached["x"][0, :, 1], example1.simulate(2.0).x[:, 0, 1])
+    png_before = by_suffix[".png"].read_bytes()
+    cached["x"] = np.zeros_like(cached["x"])
+    np.savez(by_suffix[".npz"], **cached)
+    replotted = fig03_example1.run("quick", tmp_path, plot_only=True)
+    assert [p.suffix for p in replotted] == [".pdf", ".png"]
+    assert replotted[1].read_bytes() != png_before
+
+
+def test_plot_only_without_cache_fails_clearly(tmp_path):
+    from paper_figures import fig03_example1
+    with pytest.raises(FileNotFoundError, match="without --plot-only"):
+        fig03_example1.run("quick", tmp_path, plot_only=True)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "paper_figures", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "MPLBACKEND": "Agg"})
+
+
+def test_cli_unknown_name_exits_2_and_lists_known(tmp_path):
+    result = _cli("fig3", "fig99", "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert not (tmp_path / "out").exists()  # nothing is made before names are checked
+    assert "fig99" in result.stderr and "fig3" in result.stderr
+
+
+def test_cli_makes_fig03_alias(tmp_path):
+    result = _cli("fig03", "--scale", "quick", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert "[fig3]" in result.stdout and "done in" in result.stdout
+    assert (tmp_path / "fig03_example1.pdf").stat().st_size > 0
+    result = _cli("fig3", "--plot-only", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
