@@ -367,3 +367,18 @@ def test_bad_input_raises_clear_errors():
         ren.step(e, np.zeros((2, 5)), np.zeros((2, 5)))
     with pytest.raises(ValueError, match=r"u must have shape \(2, 5\)"):
         ren.step(e, np.zeros((3, 5)), np.zeros((2, 4)))
+
+
+def test_equilibrium_reads_only_the_strict_lower_triangle():
+    """Spec Sec. 2.1: the diagonal and upper part of D11 are never read."""
+    rng = np.random.default_rng(7)
+    nv = 9
+    D11 = np.tril(rng.standard_normal((nv, nv)) / 3, -1)
+    garbage = D11 + np.triu(rng.standard_normal((nv, nv)) * 100)
+    b = rng.standard_normal((nv, 4))
+    w, c = ren.equilibrium(D11, b)
+    w2, c2 = ren.equilibrium(garbage, b)
+    np.testing.assert_array_equal(w, w2)
+    w_bar = rng.standard_normal(w.shape)
+    for a, b_ in zip(ren.equilibrium_vjp(w_bar, c), ren.equilibrium_vjp(w_bar, c2)):
+        np.testing.assert_array_equal(a, b_)

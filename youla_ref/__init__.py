@@ -14,11 +14,12 @@ learning-rate drops), :mod:`~youla_ref.gradcheck` (central-difference checks),
 """
 import os as _os
 
-# The REN workloads are chains of small, dependent BLAS calls (one per neuron), for
-# which OpenBLAS's thread start-up costs more than it saves: on the 2-core reference
-# machine a 128-neuron step_vjp took 3.6 ms with the default threads and 0.5 ms with
-# one (benchmarks/bench_ren.py). This default only takes effect if NumPy has not been
-# imported yet, and an explicit user setting always wins.
+# The REN workloads are chains of small, dependent BLAS calls (one per neuron). On an
+# idle 2-core machine one or two OpenBLAS threads give the same step times, but while
+# another process kept the second core busy a 128-neuron step_vjp took 3.6 ms with two
+# threads against 0.5 ms with one (threaded BLAS spins waiting for a busy core). One
+# thread loses nothing on these sizes and avoids that. This default only takes effect
+# if NumPy has not been imported yet, and an explicit user setting always wins.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 

@@ -51,7 +51,8 @@ from .tree import static
 __all__ = [
     "RENConfig", "DirectREN", "ContractingREN", "LipschitzREN", "GeneralREN",
     "ExplicitREN", "direct_to_explicit", "direct_to_explicit_vjp",
-    "equilibrium", "equilibrium_vjp", "step", "step_vjp", "rollout", "rollout_vjp",
+    "equilibrium", "equilibrium_vjp", "step", "step_vjp", "step_vjp_signals",
+    "step_vjp_params", "fold_time", "rollout", "rollout_vjp",
     "certificate", "contraction_lmi", "iqc_lmi", "supply", "set_zero_output",
     "ACTIVATIONS", "EPS",
 ]
@@ -714,13 +715,17 @@ class EquilibriumCache(NamedTuple):
     activation: str
 
 
-def _sigma(activation: str, v: np.ndarray, out: np.ndarray) -> None:
+def _sigma_out(activation: str):
+    """(ufunc, second operand) for sigma, chosen once outside the neuron loop.
+
+    Calling the ufunc directly avoids a Python wrapper per neuron: tanh is
+    ``tanh(v)``, relu is ``maximum(v, 0.0)``, identity is ``positive(v)`` (a copy).
+    """
     if activation == "tanh":
-        np.tanh(v, out=out)
-    elif activation == "relu":
-        np.maximum(v, 0.0, out=out)
-    else:
-        out[...] = v
+        return np.tanh, None
+    if activation == "relu":
+        return np.maximum, 0.0
+    return np.positive, None
 
 
 def _sigma_prime(activation: str, v: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -732,12 +737,31 @@ def _sigma_prime(activation: str, v: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.ones_like(v)
 
 
+def _unit_diagonal(M: np.ndarray) -> np.ndarray:
+    """A copy of M with its diagonal set to 1 (over the last two axes).
+
+    The loops below read only the diagonal and the strict lower triangle of D11 (the
+    upper triangle of its transpose), so the rest is left as it is, never masked.
+    """
+    out = np.array(M, dtype=np.float64, copy=True)
+    idx = np.arange(M.shape[-1])
+    out[..., idx, idx] = 1.0
+    return out
+
+
 def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
     """Solve w = sigma(D11 w + b) exactly by forward substitution over neurons.
 
     D11 is strictly lower triangular, so neuron i only reads neurons j < i:
     ``v_i = sum_{j<i} D11[i, j] w_j + b_i, w_i = sigma(v_i)``. The loop over i is
     inherently sequential; each iteration acts on the whole batch (and ensemble).
+
+    Implementation (why it looks like this): the work per neuron is tiny, so the cost is
+    the number of NumPy calls per neuron. The array ``w`` starts as a copy of ``b``;
+    when neuron i is evaluated, rows ``w[:i]`` already hold w_0..w_{i-1} and row ``w[i]``
+    still holds b_i, so with D = D11 + I (unit diagonal)
+    ``v_i = D[i, :i+1] @ w[:i+1]`` is one product, and ``w[i] = sigma(v_i)`` overwrites
+    b_i. Two calls per neuron, no temporaries.
 
     Parameters
     ----------
@@ -747,28 +771,44 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
     Returns
     -------
     w : (..., nv, batch)
-    cache : EquilibriumCache
+    cache : EquilibriumCache (holds the pre-activations v for the VJP)
     """
     nv = b.shape[-2]
     lead = np.broadcast_shapes(D11.shape[:-2], b.shape[:-2])
-    v = np.empty(lead + b.shape[-2:])
-    w = np.empty_like(v)
+    sigma, second = _sigma_out(activation)
+    D = _unit_diagonal(D11)      # row i is read only up to column i
+    w = np.array(np.broadcast_to(b, lead + b.shape[-2:]), dtype=np.float64, copy=True)
+    v = np.empty_like(w)
     if not lead:
-        # 2-D fast path: rows are contiguous, row i of w is w[i].
+        # rows are contiguous: w[i] is a cheap view
+        v_rows, w_rows = list(v), list(w)
         for i in range(nv):
-            np.dot(D11[i, :i], w[:i], out=v[i])
-            v[i] += b[i]
-            _sigma(activation, v[i], w[i])
+            np.dot(D[i, :i + 1], w[:i + 1], out=v_rows[i])
+            if second is None:
+                sigma(v_rows[i], out=w_rows[i])
+            else:
+                sigma(v_rows[i], second, out=w_rows[i])
     else:
         for i in range(nv):
             vi = v[..., i:i + 1, :]
-            np.matmul(D11[..., i:i + 1, :i], w[..., :i, :], out=vi)
-            vi += b[..., i:i + 1, :]
-            _sigma(activation, vi, w[..., i:i + 1, :])
+            np.matmul(D[..., i:i + 1, :i + 1], w[..., :i + 1, :], out=vi)
+            if second is None:
+                sigma(vi, out=w[..., i:i + 1, :])
+            else:
+                sigma(vi, second, out=w[..., i:i + 1, :])
     return w, EquilibriumCache(D11, v, w, activation)
 
 
 def equilibrium_vjp(w_bar: np.ndarray, cache: EquilibriumCache):
+    """Implicit-function VJP of the equilibrium layer: (D11_bar, b_bar).
+
+    See :func:`_equilibrium_vjp_signal` for b_bar; then D11_bar = tril_{-1}(b_bar w^T).
+    """
+    b_bar = _equilibrium_vjp_signal(w_bar, cache)
+    return _tril1(b_bar @ T(cache.w)), b_bar
+
+
+def _equilibrium_vjp_signal(w_bar: np.ndarray, cache: EquilibriumCache) -> np.ndarray:
     """Implicit-function VJP of the equilibrium layer (spec Sec. 2.2).
 
     With J = diag(sigma'(v)), dw = (I - J D11)^-1 J (dD11 w + db). So
@@ -776,29 +816,30 @@ def equilibrium_vjp(w_bar: np.ndarray, cache: EquilibriumCache):
     ``v_bar = J g``, ``b_bar = v_bar``, ``D11_bar = tril_{-1}(sum_batch v_bar w^T)``.
     As one reverse loop: v_bar_i = sigma'(v_i) (w_bar_i + sum_{k>i} D11[k, i] v_bar_k).
 
+    Same storage trick as the forward pass: ``g`` starts as a copy of w_bar; at neuron i,
+    rows ``g[i+1:]`` already hold v_bar_{i+1..} and ``g[i]`` still holds w_bar_i, so with
+    Dt = D11^T + I, ``w_bar_i + sum_{k>i} D11[k, i] v_bar_k = Dt[i, i:] @ g[i:]``.
+
     Returns
     -------
-    D11_bar : (..., nv, nv) strictly lower triangular
-    b_bar : (..., nv, batch)
+    b_bar : (..., nv, batch) (= v_bar)
     """
     D11, v, w = cache.D11, cache.v, cache.w
     nv = v.shape[-2]
     J = _sigma_prime(cache.activation, v, w)                           # (nv, batch)
-    D11T = np.ascontiguousarray(T(D11))                                # row i = column i of D11
-    v_bar = np.empty_like(v)
+    Dt = _unit_diagonal(T(D11))  # row i = column i of D11, read from column i on
+    g = np.array(np.broadcast_to(w_bar, v.shape), dtype=np.float64, copy=True)
+    acc = np.empty(v.shape[:-2] + (1, v.shape[-1]))
     if v.ndim == 2 and D11.ndim == 2:
+        g_rows, J_rows, acc1 = list(g), list(J), acc[0]
         for i in range(nv - 1, -1, -1):
-            np.dot(D11T[i, i + 1:], v_bar[i + 1:], out=v_bar[i])
-            v_bar[i] += w_bar[i]
-            v_bar[i] *= J[i]
+            np.dot(Dt[i, i:], g[i:], out=acc1)
+            np.multiply(acc1, J_rows[i], out=g_rows[i])
     else:
         for i in range(nv - 1, -1, -1):
-            vb = v_bar[..., i:i + 1, :]
-            np.matmul(D11T[..., i:i + 1, i + 1:], v_bar[..., i + 1:, :], out=vb)
-            vb += w_bar[..., i:i + 1, :]
-            vb *= J[..., i:i + 1, :]
-    D11_bar = _tril1(v_bar @ T(w))
-    return D11_bar, v_bar
+            np.matmul(Dt[..., i:i + 1, i:], g[..., i:, :], out=acc)
+            np.multiply(acc, J[..., i:i + 1, :], out=g[..., i:i + 1, :])
+    return g
 
 
 # ---------------------------------------------------------------------------------
@@ -846,51 +887,81 @@ def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray):
     return x_next, y, StepCache(e, x, u, eq)
 
 
-def step_vjp(x_next_bar: np.ndarray | None, y_bar: np.ndarray | None, cache: StepCache,
-             e_bar: ExplicitREN | None = None):
-    """Adjoint of :func:`step` (spec Sec. 7.4).
-
-    Parameters
-    ----------
-    x_next_bar, y_bar : cotangents of x_next and y (None means zero).
-    e_bar : optional accumulator; the explicit-parameter cotangents of this step are
-        added into its arrays in place (used by rollouts to sum over time).
+def step_vjp_signals(x_next_bar: np.ndarray | None, y_bar: np.ndarray | None,
+                     cache: StepCache):
+    """Signal part of the step adjoint (spec Sec. 7.4): cotangents of x, u and b.
 
     Returns
     -------
-    e_bar : ExplicitREN of cotangents, x_bar : (nx, batch), u_bar : (nu, batch)
+    x_bar : (*lead, nx, batch), u_bar : (*lead, nu, batch), b_bar : (*lead, nv, batch)
     """
     e, x, u, eq = cache
-    w = eq.w
-    if e_bar is None:
-        e_bar = tree.zeros_like(e)
     if x_next_bar is None:
         x_next_bar = np.zeros_like(x)
     if y_bar is None:
         y_bar = np.zeros(x.shape[:-2] + (e.C2.shape[-2], x.shape[-1]))
-    # undo y = C2 x + D21 w + D22 u + by
-    e_bar.C2[...] += y_bar @ T(x)
-    e_bar.D21[...] += y_bar @ T(w)
-    e_bar.D22[...] += y_bar @ T(u)
-    e_bar.by[...] += np.sum(y_bar, axis=-1, keepdims=True)
-    # undo x_next = A x + B1 w + B2 u + bx
-    e_bar.A[...] += x_next_bar @ T(x)
-    e_bar.B1[...] += x_next_bar @ T(w)
-    e_bar.B2[...] += x_next_bar @ T(u)
-    e_bar.bx[...] += np.sum(x_next_bar, axis=-1, keepdims=True)
     # w feeds x_next and y: its cotangents add
     w_bar = T(e.B1) @ x_next_bar + T(e.D21) @ y_bar                     # (nv, batch)
-    # undo the equilibrium layer (implicit-function VJP)
-    D11_bar, b_bar = equilibrium_vjp(w_bar, eq)
-    e_bar.D11[...] += D11_bar
-    # undo b = C1 x + D12 u + bv
-    e_bar.C1[...] += b_bar @ T(x)
-    e_bar.D12[...] += b_bar @ T(u)
-    e_bar.bv[...] += np.sum(b_bar, axis=-1, keepdims=True)
+    # undo the equilibrium layer (implicit-function VJP); b_bar = v_bar
+    b_bar = _equilibrium_vjp_signal(w_bar, eq)
     # x and u feed b, x_next and y: cotangents add
     x_bar = T(e.A) @ x_next_bar + T(e.C2) @ y_bar + T(e.C1) @ b_bar
     u_bar = T(e.B2) @ x_next_bar + T(e.D22) @ y_bar + T(e.D12) @ b_bar
+    return x_bar, u_bar, b_bar
+
+
+def step_vjp_params(x_next_bar: np.ndarray, y_bar: np.ndarray, b_bar: np.ndarray,
+                    x: np.ndarray, u: np.ndarray, w: np.ndarray,
+                    activation: str = "tanh") -> ExplicitREN:
+    """Parameter part of the step adjoint (spec Sec. 7.4): sums of outer products.
+
+    Every argument has shape (*lead, n, columns). The columns are the batch of one
+    step, or time and batch folded together (:func:`fold_time`), which turns the sum
+    over a whole window into one matrix product per parameter.
+
+    Returns
+    -------
+    e_bar : ExplicitREN, e.g. ``A_bar = sum_cols x_next_bar x^T``,
+        ``D11_bar = tril_{-1}(sum_cols b_bar w^T)``.
+    """
+    def cols(a: np.ndarray) -> np.ndarray:
+        return np.sum(a, axis=-1, keepdims=True)
+
+    return ExplicitREN(
+        A=x_next_bar @ T(x), B1=x_next_bar @ T(w), B2=x_next_bar @ T(u), bx=cols(x_next_bar),
+        C2=y_bar @ T(x), D21=y_bar @ T(w), D22=y_bar @ T(u), by=cols(y_bar),
+        C1=b_bar @ T(x), D11=_tril1(b_bar @ T(w)), D12=b_bar @ T(u), bv=cols(b_bar),
+        activation=activation)
+
+
+def step_vjp(x_next_bar: np.ndarray | None, y_bar: np.ndarray | None, cache: StepCache):
+    """Adjoint of :func:`step` (spec Sec. 7.4).
+
+    Parameters
+    ----------
+    x_next_bar, y_bar : cotangents of x_next (*lead, nx, batch) and y (*lead, ny, batch);
+        None means zero.
+
+    Returns
+    -------
+    e_bar : ExplicitREN of cotangents (summed over the batch)
+    x_bar : (*lead, nx, batch)
+    u_bar : (*lead, nu, batch)
+    """
+    e, x, u, eq = cache
+    if x_next_bar is None:
+        x_next_bar = np.zeros_like(x)
+    if y_bar is None:
+        y_bar = np.zeros(x.shape[:-2] + (e.C2.shape[-2], x.shape[-1]))
+    x_bar, u_bar, b_bar = step_vjp_signals(x_next_bar, y_bar, cache)
+    e_bar = step_vjp_params(x_next_bar, y_bar, b_bar, x, u, eq.w, e.activation)
     return e_bar, x_bar, u_bar
+
+
+def fold_time(A: np.ndarray) -> np.ndarray:
+    """(T, *lead, n, batch) -> (*lead, n, T * batch): time folded into the columns."""
+    moved = np.moveaxis(A, 0, -2)                                      # (*lead, n, T, batch)
+    return moved.reshape(moved.shape[:-2] + (moved.shape[-2] * moved.shape[-1],))
 
 
 class RolloutCache(NamedTuple):
@@ -930,11 +1001,16 @@ def rollout(e: ExplicitREN, x0: np.ndarray, U: np.ndarray):
 def rollout_vjp(X_bar: np.ndarray | None, Y_bar: np.ndarray | None, cache: RolloutCache):
     """Backpropagation through time for :func:`rollout`.
 
-    Adjoint recursion, with lambda_t the cotangent of x_t:
+    Adjoint recursion, with lambda_t the cotangent of x_t and the signal part of the
+    step adjoint (:func:`step_vjp_signals`):
+
         lambda_T = X_bar_T,
-        (e_bar_t, lambda_t', U_bar_t) = step_vjp(lambda_{t+1}, Y_bar_t, cache_t),
-        lambda_t = lambda_t' + X_bar_t,     e_bar = sum_t e_bar_t,
-    for t = T-1, ..., 0. Either cotangent may be None (zero).
+        (lambda_t', U_bar_t, b_bar_t) = step_vjp_signals(lambda_{t+1}, Y_bar_t, cache_t),
+        lambda_t = lambda_t' + X_bar_t,                      t = T-1, ..., 0,
+
+    then the parameter cotangents, summed over time, in one product per parameter:
+    e_bar = step_vjp_params(lambda_{1..T}, Y_bar, b_bar, x_{0..T-1}, U, w) with time
+    folded into the columns. Either cotangent may be None (zero).
 
     Returns
     -------
@@ -942,18 +1018,26 @@ def rollout_vjp(X_bar: np.ndarray | None, Y_bar: np.ndarray | None, cache: Rollo
     """
     e, steps = cache
     horizon = len(steps)
-    e_bar = tree.zeros_like(e)
     if horizon == 0:
         raise ValueError("rollout_vjp needs a rollout of at least one step")
     x_shape = steps[0].x.shape
-    lam = np.zeros(x_shape) if X_bar is None else np.array(X_bar[horizon], dtype=np.float64)
+    y_shape = x_shape[:-2] + (e.C2.shape[-2], x_shape[-1])
+    if Y_bar is None:
+        Y_bar = np.zeros((horizon,) + y_shape)
+    Lam = np.empty((horizon + 1,) + x_shape)                        # lambda_0 .. lambda_T
+    Lam[horizon] = 0.0 if X_bar is None else X_bar[horizon]
     U_bar = np.empty((horizon,) + steps[0].u.shape)
+    B_bar = np.empty((horizon,) + steps[0].eq.v.shape)
     for t in reversed(range(horizon)):
-        y_bar_t = None if Y_bar is None else Y_bar[t]
-        _, lam, U_bar[t] = step_vjp(lam, y_bar_t, steps[t], e_bar)
+        Lam[t], U_bar[t], B_bar[t] = step_vjp_signals(Lam[t + 1], Y_bar[t], steps[t])
         if X_bar is not None:
-            lam = lam + X_bar[t]
-    return e_bar, lam, U_bar
+            Lam[t] += X_bar[t]
+    Xs = np.stack([s.x for s in steps])
+    Us = np.stack([s.u for s in steps])
+    Ws = np.stack([s.eq.w for s in steps])
+    e_bar = step_vjp_params(fold_time(Lam[1:]), fold_time(Y_bar), fold_time(B_bar),
+                            fold_time(Xs), fold_time(Us), fold_time(Ws), e.activation)
+    return e_bar, Lam[0], U_bar
 
 
 # ---------------------------------------------------------------------------------
