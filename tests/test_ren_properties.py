@@ -27,10 +27,7 @@ perturbs = st.sampled_from([0.0, 0.3])
 
 def lmi_ok(L: np.ndarray) -> tuple[bool, float, float]:
     """lambda_max(sym L) <= 1e-9 max(1, max|L_ij|) (spec Sec. 5.5)."""
-    if L.size == 0:
-        return True, 0.0, 0.0
-    lam = np.linalg.eigvalsh(0.5 * (L + L.T))[-1]
-    tol = 1e-9 * max(1.0, np.max(np.abs(L)))
+    lam, tol = ren.lmi_max_eig(L)
     return lam <= tol, lam, tol
 
 
@@ -108,11 +105,11 @@ def test_lmis_hold_with_the_certificate(kind, sz, seed, alpha, gamma, init, pert
     if p.config.nx:
         assert np.linalg.eigvalsh(P)[0] > 0
         assert np.max(np.abs(np.linalg.eigvals(e.A))) <= alpha * (1 + 1e-9)
-    ok, lam, tol = lmi_ok(ren.contraction_lmi(e, P, Lam, alpha))
+    ok, lam, tol = lmi_ok(ren.contraction_lmi(e, P, Lam, alpha_bar=alpha))
     assert ok, f"contraction LMI: lambda_max {lam:.3e} > {tol:.3e}"
     if kind != "contracting":
         Q, S, R = ren.supply(p)
-        ok, lam, tol = lmi_ok(ren.iqc_lmi(e, P, Lam, Q, S, R, alpha))
+        ok, lam, tol = lmi_ok(ren.iqc_lmi(e, P, Lam, Q, S, R, alpha_bar=alpha))
         assert ok, f"IQC LMI: lambda_max {lam:.3e} > {tol:.3e}"
 
 
@@ -266,5 +263,5 @@ def test_zero_output_then_training_step_keeps_certificates():
     assert np.any(Y2 != 0.0)
     P, Lam = ren.certificate(p2)
     Q, S, R = ren.supply(p2)
-    assert lmi_ok(ren.iqc_lmi(e2, P, Lam, Q, S, R))[0]
-    assert lmi_ok(ren.contraction_lmi(e2, P, Lam))[0]
+    assert lmi_ok(ren.iqc_lmi(e2, P, Lam, Q, S, R, alpha_bar=1.0))[0]
+    assert lmi_ok(ren.contraction_lmi(e2, P, Lam, alpha_bar=1.0))[0]

@@ -53,7 +53,7 @@ __all__ = [
     "ExplicitREN", "direct_to_explicit", "direct_to_explicit_vjp",
     "equilibrium", "equilibrium_vjp", "step", "step_vjp", "step_vjp_signals",
     "step_vjp_params", "fold_time", "rollout", "rollout_vjp",
-    "certificate", "contraction_lmi", "iqc_lmi", "supply", "set_zero_output",
+    "certificate", "contraction_lmi", "iqc_lmi", "lmi_max_eig", "supply", "set_zero_output",
     "ACTIVATIONS", "EPS",
 ]
 
@@ -603,7 +603,7 @@ def direct_to_explicit(p: DirectREN) -> tuple[ExplicitREN, ExplicitCache]:
         A=A, B1=B1, B2=B2,
         C1=-lam_inv * H21,                                               # B6 row scalings
         C2=p.C2,
-        D11=-lam_inv * _tril1(H22),
+        D11=lam_inv * _tril1(-H22),     # tril after negation: exact +0 above the diagonal
         D12=lam_inv * p.D12,
         D21=p.D21, D22=D22,
         bx=p.bx, bv=p.bv, by=p.by,                                       # B8 unchanged
@@ -1044,15 +1044,18 @@ def rollout_vjp(X_bar: np.ndarray | None, Y_bar: np.ndarray | None, cache: Rollo
 # Certificates (spec Sec. 5)
 # ---------------------------------------------------------------------------------
 
-def certificate(p: DirectREN) -> tuple[np.ndarray, np.ndarray]:
+def certificate(p: DirectREN, cache: ExplicitCache | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Storage matrix and equilibrium multiplier, spec Sec. 5.2.
+
+    ``cache`` (from ``direct_to_explicit(p)``) avoids recomputing the map.
 
     Returns
     -------
     P : (*lead, nx, nx), P = E^T H33^-1 E (symmetric positive definite)
     Lambda : (*lead, nv, nv), diag(H22) / 2
     """
-    _, c = direct_to_explicit(p)
+    c = cache if cache is not None else direct_to_explicit(p)[1]
     nx, nv = p.config.nx, p.config.nv
     H = c.H
     H33 = H[..., nx + nv:, nx + nv:]
@@ -1078,9 +1081,13 @@ def _multiplier_terms(C1, D11, D12, Lambda):
     return T(Cw) @ Mw @ Cw
 
 
-def contraction_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray,
-                    alpha_bar: float = 1.0) -> np.ndarray:
-    """L_c of spec Sec. 5.3 ((nx + nv) square); contraction holds when L_c <= 0."""
+def contraction_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray, *,
+                    alpha_bar: float) -> np.ndarray:
+    """L_c of spec Sec. 5.3 ((nx + nv) square); contraction at rate alpha_bar when L_c <= 0.
+
+    alpha_bar is required (``p.config.alpha_bar``): a default of 1 would silently check
+    a looser rate for models built with alpha_bar < 1.
+    """
     nx, nv = e.A.shape[-1], e.D11.shape[-1]
     AB = np.concatenate([e.A, e.B1], axis=-1)
     L = T(AB) @ P @ AB
@@ -1090,7 +1097,7 @@ def contraction_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray,
 
 
 def iqc_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray, Q: np.ndarray,
-            S: np.ndarray, R: np.ndarray, alpha_bar: float = 1.0) -> np.ndarray:
+            S: np.ndarray, R: np.ndarray, *, alpha_bar: float) -> np.ndarray:
     """L of spec Sec. 5.4 ((nx + nv + nu) square); (Q, S, R)-dissipative when L <= 0."""
     nu, nx, nv, ny = e.sizes
     lead = e.A.shape[:-2]
@@ -1105,3 +1112,15 @@ def iqc_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray, Q: np.ndarray,
     L -= T(Cy) @ Msup @ Cy
     L += _multiplier_terms(e.C1, e.D11, e.D12, Lambda)
     return L
+
+
+def lmi_max_eig(L: np.ndarray) -> tuple[float, float]:
+    """(lambda_max of the symmetric part of L, the tolerance of spec Sec. 5.5).
+
+    The LMI holds numerically when ``lambda_max <= tol = 1e-9 max(1, max|L_ij|)``.
+    Ensemble inputs (*lead, n, n) give the largest value over all models.
+    """
+    if L.size == 0:
+        return 0.0, 1e-9
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (L + T(L)))[..., -1]))
+    return lam, 1e-9 * max(1.0, float(np.max(np.abs(L))))

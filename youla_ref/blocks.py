@@ -1,0 +1,258 @@
+"""Closed-loop building blocks: plants, observers, base controllers, filters, costs.
+
+Every block is a frozen dataclass of constants (its parameters) with a ``step`` and,
+directly below it, a ``step_vjp``. A closed-loop step (:mod:`youla_ref.closed_loop`)
+composes them in the order of the paper's Youla controller (main.tex, eq.
+``eqn:youla-ctrl``)::
+
+    y = C x + v                          plant measurement
+    yhat = C_o xhat,  ytilde = y - yhat  observer output, innovation
+    (s+, r) = W2(s, ytilde or y)         optional filter on the learned model's input
+    (q+, utilde) = model(q, r)           learned model (REN, LSTM, MLP, static map)
+    u = Kx xhat + Ky y + utilde          base controller plus the learned correction
+    xhat+ = f_o(xhat, y, u)              observer
+    g = cost(x, u)                       stage cost
+    x+ = f(x, u) + Bw w                  plant (per-sample parameters allowed)
+
+Block interfaces (``lead`` = optional leading ensemble axes, columns = batch):
+
+============== ===================================== ==============================
+block          step                                  step_vjp
+============== ===================================== ==============================
+plant          ``(x_next, cache) = step(x, u, w)``     ``(x_bar, u_bar) = step_vjp(x_next_bar, cache)``
+observer       ``(xhat_next, cache) = step(xhat, y, u)`` ``(xhat_bar, y_bar, u_bar) = step_vjp(xhat_next_bar, cache)``
+filter         ``(s_next, r, cache) = step(s, e)``     ``(s_bar, e_bar) = step_vjp(s_next_bar, r_bar, cache)``
+cost           ``(g, cache) = stage(x, u)``            ``(x_bar, u_bar) = stage_vjp(g_bar, cache)``
+============== ===================================== ==============================
+
+Measurements are linear in every experiment of the paper (``plant.C``, ``observer.C``),
+and the base controller is a static linear map ``u_b = Kx xhat + Ky y`` (Doyle and
+cart-pole: Kx = -K, Ky = 0; nonlinear example: Kx = 0, Ky = [1, -1.5]; Example 1: 0).
+
+Shapes: x (*lead, nx, B), u (*lead, nu, B), w (*lead, nw, B), y (*lead, ny, B),
+per-sample plant matrices (B, nx, nx) (one per batch column, for the cart-pole masses).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = ["T", "apply", "apply_T", "LinearSS", "LinearPlant", "LinearObserver",
+           "BaseController", "QuadraticCost", "identity_filter", "as_matrix",
+           "from_statespace"]
+
+
+def T(M: np.ndarray) -> np.ndarray:
+    """Transpose of the last two axes."""
+    return np.swapaxes(M, -1, -2)
+
+
+def apply(M: np.ndarray, x: np.ndarray, per_sample: bool = False) -> np.ndarray:
+    """M x, with M (n, m) shared or (B, n, m) one matrix per batch column of x (*, m, B)."""
+    if per_sample:
+        return np.einsum("bij,...jb->...ib", M, x)
+    return M @ x
+
+
+def apply_T(M: np.ndarray, x: np.ndarray, per_sample: bool = False) -> np.ndarray:
+    """M^T x, the adjoint of :func:`apply`."""
+    if per_sample:
+        return np.einsum("bji,...jb->...ib", M, x)
+    return T(M) @ x
+
+
+def as_matrix(name: str, M: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    """A float64 copy of M, checked against ``shape`` (None = any size on that axis)."""
+    M = np.array(M, dtype=np.float64)
+    if M.ndim != len(shape) or any(s is not None and s != m for s, m in zip(shape, M.shape)):
+        raise ValueError(f"{name} must have shape {shape}, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} has non-finite entries")
+    return M
+
+
+# ---------------------------------------------------------------------------------
+# Linear state space (filters W1/W2, LQG controllers)
+# ---------------------------------------------------------------------------------
+
+class LinearCache(NamedTuple):
+    pass
+
+
+@dataclass(frozen=True)
+class LinearSS:
+    """Discrete linear block s+ = A s + B e, r = C s + D e (spec Sec. 4.3 filter step).
+
+    A (n, n), B (n, m), C (p, n), D (p, m); n = 0 gives the static gain r = D e.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+    def __post_init__(self):
+        n = np.shape(self.A)[0] if np.ndim(self.A) == 2 else -1
+        object.__setattr__(self, "A", as_matrix("A", self.A, (n, n)))
+        object.__setattr__(self, "B", as_matrix("B", self.B, (n, None)))
+        object.__setattr__(self, "C", as_matrix("C", self.C, (None, n)))
+        object.__setattr__(self, "D", as_matrix("D", self.D, (self.C.shape[0], self.B.shape[1])))
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        """(n states, m inputs, p outputs)."""
+        return self.A.shape[0], self.B.shape[1], self.C.shape[0]
+
+    def step(self, s: np.ndarray, e: np.ndarray):
+        """r = C s + D e, s_next = A s + B e. s (*lead, n, B), e (*lead, m, B)."""
+        r = self.C @ s + self.D @ e
+        s_next = self.A @ s + self.B @ e
+        return s_next, r, LinearCache()
+
+    def step_vjp(self, s_next_bar: np.ndarray, r_bar: np.ndarray, cache: LinearCache):
+        """(s_bar, e_bar): s and e each feed r and s_next, so their cotangents add."""
+        s_bar = T(self.A) @ s_next_bar + T(self.C) @ r_bar
+        e_bar = T(self.B) @ s_next_bar + T(self.D) @ r_bar
+        return s_bar, e_bar
+
+
+def identity_filter(m: int = 1) -> LinearSS:
+    """The "no filter" block: 0 states, r = e."""
+    return LinearSS(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.eye(m))
+
+
+def from_statespace(sys: Any) -> LinearSS:
+    """A :class:`LinearSS` from a discrete python-control ``StateSpace`` (or any object
+    with A, B, C, D attributes)."""
+    dt = getattr(sys, "dt", None)
+    if dt is not None and dt is not True and (dt == 0):
+        raise ValueError("from_statespace needs a discrete-time system (dt > 0), got dt = 0")
+    return LinearSS(np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), np.asarray(sys.D))
+
+
+# ---------------------------------------------------------------------------------
+# Linear plant and observer (Doyle, cart-pole)
+# ---------------------------------------------------------------------------------
+
+class PlantCache(NamedTuple):
+    pass
+
+
+@dataclass(frozen=True)
+class LinearPlant:
+    """x+ = A x + B u + Bw w, y = C x + v.
+
+    A is (nx, nx), or (B, nx, nx) with ``per_sample=True`` (one plant per batch column,
+    e.g. one pole mass each; spec Sec. 4.1). B (nx, nu), Bw (nx, nw), C (ny, nx).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    Bw: np.ndarray
+    C: np.ndarray
+    per_sample: bool = False
+
+    def __post_init__(self):
+        A = np.array(self.A, dtype=np.float64)
+        nx = A.shape[-1]
+        lead = (None,) if self.per_sample else ()
+        object.__setattr__(self, "A", as_matrix("A", A, lead + (nx, nx)))
+        object.__setattr__(self, "B", as_matrix("B", self.B, (nx, None)))
+        object.__setattr__(self, "Bw", as_matrix("Bw", self.Bw, (nx, None)))
+        object.__setattr__(self, "C", as_matrix("C", self.C, (None, nx)))
+
+    @property
+    def sizes(self) -> tuple[int, int, int, int]:
+        """(nx, nu, nw, ny)."""
+        return self.A.shape[-1], self.B.shape[1], self.Bw.shape[1], self.C.shape[0]
+
+    def step(self, x: np.ndarray, u: np.ndarray, w: np.ndarray):
+        x_next = apply(self.A, x, self.per_sample) + self.B @ u + self.Bw @ w
+        return x_next, PlantCache()
+
+    def step_vjp(self, x_next_bar: np.ndarray, cache: PlantCache):
+        x_bar = apply_T(self.A, x_next_bar, self.per_sample)
+        u_bar = T(self.B) @ x_next_bar
+        return x_bar, u_bar
+
+
+class ObserverCache(NamedTuple):
+    pass
+
+
+@dataclass(frozen=True)
+class LinearObserver:
+    """Luenberger predictor xhat+ = A xhat + B u + L (y - C xhat), yhat = C xhat."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    L: np.ndarray
+
+    def __post_init__(self):
+        n = np.shape(self.A)[0]
+        object.__setattr__(self, "A", as_matrix("A", self.A, (n, n)))
+        object.__setattr__(self, "B", as_matrix("B", self.B, (n, None)))
+        object.__setattr__(self, "C", as_matrix("C", self.C, (None, n)))
+        object.__setattr__(self, "L", as_matrix("L", self.L, (n, self.C.shape[0])))
+
+    @property
+    def nx(self) -> int:
+        return self.A.shape[0]
+
+    def step(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray):
+        xhat_next = self.A @ xhat + self.B @ u + self.L @ (y - self.C @ xhat)
+        return xhat_next, ObserverCache()
+
+    def step_vjp(self, xhat_next_bar: np.ndarray, cache: ObserverCache):
+        ytilde_bar = T(self.L) @ xhat_next_bar                 # the L (y - C xhat) term
+        xhat_bar = T(self.A) @ xhat_next_bar - T(self.C) @ ytilde_bar
+        u_bar = T(self.B) @ xhat_next_bar
+        return xhat_bar, ytilde_bar, u_bar
+
+
+@dataclass(frozen=True)
+class BaseController:
+    """Static linear base controller u_b = Kx xhat + Ky y (Kx (nu, nxhat), Ky (nu, ny))."""
+
+    Kx: np.ndarray
+    Ky: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "Kx", as_matrix("Kx", self.Kx, (None, None)))
+        object.__setattr__(self, "Ky", as_matrix("Ky", self.Ky, (self.Kx.shape[0], None)))
+
+
+# ---------------------------------------------------------------------------------
+# Costs
+# ---------------------------------------------------------------------------------
+
+class CostCache(NamedTuple):
+    x: np.ndarray
+    u: np.ndarray
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """g(x, u) = x^T Qc x + u^T Rc u per batch column (Doyle, cart-pole)."""
+
+    Qc: np.ndarray
+    Rc: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "Qc", as_matrix("Qc", self.Qc, (None, None)))
+        object.__setattr__(self, "Rc", as_matrix("Rc", self.Rc, (None, None)))
+
+    def stage(self, x: np.ndarray, u: np.ndarray):
+        """g (*lead, B)."""
+        g = np.sum(x * (self.Qc @ x), axis=-2) + np.sum(u * (self.Rc @ u), axis=-2)
+        return g, CostCache(x, u)
+
+    def stage_vjp(self, g_bar: np.ndarray, cache: CostCache):
+        x, u = cache
+        gb = g_bar[..., None, :]
+        x_bar = gb * ((self.Qc + T(self.Qc)) @ x)
+        u_bar = gb * ((self.Rc + T(self.Rc)) @ u)
+        return x_bar, u_bar
