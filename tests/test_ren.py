@@ -51,7 +51,10 @@ def test_direct_to_explicit_vjp_every_field(kind, sizes, options):
 
         def loss(pp, _inner=loss):  # noqa: F811 - re-insert the frozen Y3
             return _inner(dataclasses.replace(pp, Y3=fixed_Y3))
-    err = gradcheck.entrywise_error(loss, p_bar, p, h=1e-6)
+    # random (Q, S, R) supplies can be ill-conditioned (cond Q ~ 1e2): FD round-off then
+    # dominates at h = 1e-6, so the general variant uses h = 1e-5 (spec ren.md Sec. 9.6)
+    h = 1e-5 if kind == "general" else 1e-6
+    err = gradcheck.entrywise_error(loss, p_bar, p, h=h)
     assert err < TOL, f"{kind} {sizes} {options}: relative error {err:.2e}"
 
 

@@ -1,0 +1,95 @@
+"""Print the worst central-difference errors of the REN adjoints (float64, h = 1e-6).
+
+    python benchmarks/gradcheck_report.py
+
+Rows: the direct -> explicit map for every variant and output/input shape case
+(entrywise, every direct field; h = 1e-5 for the general variant, whose random supplies
+can be ill-conditioned), the equilibrium layer, one step (entrywise) and a
+20-step rollout through the direct map (directional, 5 random directions). The test
+suite asserts the same checks with a tolerance of 1e-6 (tests/test_ren.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+import youla_ref  # noqa: E402,F401  (before NumPy: BLAS thread default)
+import numpy as np  # noqa: E402
+
+from youla_ref import gradcheck, ren, tree  # noqa: E402
+from _models import KINDS, make  # noqa: E402
+
+SHAPES = {"ny < nu": (3, 3, 4, 1), "ny = nu": (2, 3, 4, 2), "ny > nu": (1, 2, 3, 3),
+          "nv = 0": (2, 3, 0, 2), "nx = 0": (2, 0, 3, 2)}
+
+
+def d2e_error(p) -> float:
+    # general (Q, S, R) draws can be badly conditioned (cond Q ~ 1e2, |D22| ~ 30): FD
+    # round-off dominates at h = 1e-6, so use h = 1e-5 there (spec ren.md Sec. 9.6)
+    h = 1e-5 if p.config.kind == "general" else 1e-6
+    e, cache = ren.direct_to_explicit(p)
+    weights = tree.tree_map(lambda a: np.random.default_rng(1).standard_normal(a.shape), e)
+    p_bar = ren.direct_to_explicit_vjp(weights, cache)
+    if p.Y3 is not None and p.config.d == 1:   # structurally zero gradient: freeze Y3
+        Y3 = p.Y3
+        loss = lambda q: tree.vdot(ren.direct_to_explicit(dataclasses.replace(q, Y3=Y3))[0], weights)  # noqa: E731
+        return gradcheck.entrywise_error(loss, dataclasses.replace(p_bar, Y3=None),
+                                         dataclasses.replace(p, Y3=None), h=h)
+    return gradcheck.entrywise_error(lambda q: tree.vdot(ren.direct_to_explicit(q)[0], weights),
+                                     p_bar, p, h=h)
+
+
+def rollout_error(p, horizon: int = 20) -> float:
+    c = p.config
+    rng = np.random.default_rng(2)
+    x0, U = rng.standard_normal((c.nx, 3)), rng.standard_normal((horizon, c.nu, 3))
+    Yw = rng.standard_normal((horizon, c.ny, 3))
+
+    def loss(th):
+        e, _ = ren.direct_to_explicit(th["p"])
+        return np.vdot(ren.rollout(e, th["x0"], th["U"])[1], Yw)
+
+    e, ce = ren.direct_to_explicit(p)
+    _, _, cr = ren.rollout(e, x0, U)
+    e_bar, x0_bar, U_bar = ren.rollout_vjp(None, Yw, cr)
+    grad = {"p": ren.direct_to_explicit_vjp(e_bar, ce), "x0": x0_bar, "U": U_bar}
+    return max(gradcheck.directional_error(loss, grad, {"p": p, "x0": x0, "U": U},
+                                           np.random.default_rng(s))[0] for s in range(5))
+
+
+def main() -> None:
+    print(f"{'map':<22} {'shape':<9} {'direct->explicit':>17} {'rollout (20 steps)':>19}")
+    worst = 0.0
+    for kind in KINDS:
+        for label, sizes in SHAPES.items():
+            p = make(kind, *sizes, seed=3, perturb=0.3)
+            a, b = d2e_error(p), rollout_error(p)
+            worst = max(worst, a, b)
+            print(f"{kind:<22} {label:<9} {a:>17.2e} {b:>19.2e}")
+    for label, kw in {"long_memory, a=0.8": dict(init="long_memory", alpha_bar=0.8),
+                      "polar off": dict(polar=False),
+                      "c=-1/2, eps in M": dict(cayley_c=-0.5, eps_in="M")}.items():
+        p = make("lipschitz", 4, 2, 3, 2, seed=5, perturb=0.3, **kw)
+        a, b = d2e_error(p), rollout_error(p)
+        worst = max(worst, a, b)
+        print(f"{'lipschitz ' + label:<22} {'ny < nu':<9} {a:>17.2e} {b:>19.2e}")
+    rng = np.random.default_rng(0)
+    D11, bias = np.tril(rng.standard_normal((12, 12)) / 3, -1), rng.standard_normal((12, 5))
+    w, c = ren.equilibrium(D11, bias)
+    w_bar = rng.standard_normal(w.shape)
+    D_bar, b_bar = ren.equilibrium_vjp(w_bar, c)
+    mask = np.tril(np.ones_like(D11), -1)
+    err = gradcheck.entrywise_error(
+        lambda th: np.vdot(ren.equilibrium(th["D"] * mask, th["b"])[0], w_bar),
+        {"D": D_bar, "b": b_bar}, {"D": D11, "b": bias})
+    worst = max(worst, err)
+    print(f"equilibrium layer (nv=12, tanh), entrywise: {err:.2e}")
+    print(f"worst relative error: {worst:.2e}")
+
+
+if __name__ == "__main__":
+    main()
