@@ -207,10 +207,11 @@ class LinearObserver:
         return xhat_next, ObserverCache()
 
     def step_vjp(self, xhat_next_bar: np.ndarray, cache: ObserverCache):
-        ytilde_bar = T(self.L) @ xhat_next_bar                 # the L (y - C xhat) term
-        xhat_bar = T(self.A) @ xhat_next_bar - T(self.C) @ ytilde_bar
+        """(xhat_bar, y_bar, u_bar). xhat feeds A xhat and the innovation: cotangents add."""
+        y_bar = T(self.L) @ xhat_next_bar                      # through L (y - C xhat)
+        xhat_bar = T(self.A) @ xhat_next_bar - T(self.C) @ y_bar
         u_bar = T(self.B) @ xhat_next_bar
-        return xhat_bar, ytilde_bar, u_bar
+        return xhat_bar, y_bar, u_bar
 
 
 @dataclass(frozen=True)
