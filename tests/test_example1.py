@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from youla_ref.closed_loop import YoulaState, simulate_youla, youla_step
+from youla_ref import closed_loop
 from youla_ref.systems import example1
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,8 +32,8 @@ def _matches_some_rotation(values: np.ndarray, cycle: np.ndarray, atol: float) -
 def test_shapes_are_time_first_with_batch_last():
     tr = example1.simulate(2.0)
     assert tr.x.shape == (25, 1, 2) and tr.xhat.shape == (25, 1, 2)
-    assert tr.u.shape == (24, 1, 2) and tr.ytilde.shape == (24, 1, 2)
-    assert tr.s.shape == (25, 0, 2) and tr.q.shape == (25, 0, 2)
+    assert tr.u.shape == (24, 1, 2) and tr.y.shape == (24, 1, 2)
+    assert tr.state_T.s2.shape == (0, 2) and tr.state_T.q.shape == (0, 2)
     np.testing.assert_array_equal(tr.x[0, 0], [-1.0, 0.0])   # ICs a, b
     np.testing.assert_array_equal(tr.xhat[0, 0], [0.0, -1.0])
 
@@ -71,9 +71,10 @@ def test_step_uses_old_values_on_both_lines():
     # xhat+ = 0.5|xhat| + u, all from the step-t values.
     rng = np.random.default_rng(0)
     x, xhat, w = rng.normal(size=(3, 1, 7)) * 3
-    state = YoulaState(x, xhat, np.zeros((0, 7)), np.zeros((0, 7)))
-    nxt, sig = youla_step(example1.PLANT, example1.OBSERVER, example1.BASE,
-                          example1.YOULA, state, w)
+    empty = np.zeros((0, 7))
+    state = closed_loop.LoopState(x=x, xhat=xhat, s2=empty, q=empty, s1=empty)
+    nxt, sig, _ = closed_loop.step(example1.task(), closed_loop.Policy("youla"),
+                                   example1.youla_map(), state, w, np.zeros_like(w))
     u = np.minimum(2.5 - 5 * (x - xhat), 0)
     np.testing.assert_allclose(sig.u, u, rtol=0, atol=1e-15)
     np.testing.assert_allclose(nxt.x, 0.5 * np.abs(x) + u + w, rtol=0, atol=1e-15)
@@ -89,36 +90,6 @@ def test_measurement_noise_variant():
     for last_two in (x[-2:, 0], x[-2:, 1]):
         assert np.allclose(sorted(last_two), [-1.2, 0.6], atol=1e-3, rtol=0)
     assert abs(x[-1, 0] - x[-1, 1]) > 1.7  # out of phase: one low, one high
-
-
-def test_simulate_youla_vector_state_linear_case():
-    # General shapes: a 2-state LTI plant, an open-loop observer copy (L = 0), the
-    # base controller uhat = -K s with s its own copy of xhat, and Q = 0; the loop
-    # must equal the hand-written recursion.
-    from youla_ref.closed_loop import BaseController, Observer, Plant, memoryless_youla
-    rng = np.random.default_rng(1)
-    A = 0.5 * rng.normal(size=(2, 2))
-    B = rng.normal(size=(2, 1))
-    C = rng.normal(size=(1, 2))
-    K = rng.normal(size=(1, 2))
-    plant = Plant(f=lambda x, eta, u: A @ x + B @ u, h=lambda x: C @ x, nx=2, nu=1, ny=1)
-    observer = Observer(f_o=lambda xh, eta, u, y: A @ xh + B @ u, h_o=lambda xh: C @ xh,
-                        nxhat=2)
-    base = BaseController(f_b=lambda s, eta, u, y: A @ s + B @ u,
-                          k=lambda s, eta, y: -K @ s, ns=2)
-    youla = memoryless_youla(lambda ytilde: np.zeros((1, ytilde.shape[-1])))
-    T, batch = 6, 3
-    x0, xh0 = rng.normal(size=(2, 2, batch))
-    W = rng.normal(size=(T, 2, batch))
-    tr = simulate_youla(plant, observer, base, youla, x0, xh0, W, s0=xh0)
-    x, xh = x0, xh0
-    for t in range(T):
-        u = -K @ xh
-        x, xh = A @ x + B @ u + W[t], A @ xh + B @ u
-        np.testing.assert_allclose(tr.x[t + 1], x, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(tr.xhat[t + 1], xh, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.s, tr.xhat, rtol=0, atol=1e-12)
-    assert tr.u.shape == (T, 1, batch) and tr.y.shape == (T, 1, batch)
 
 
 # ------------------------------------------------------------------ figure and CLI

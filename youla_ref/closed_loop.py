@@ -1,339 +1,357 @@
-"""Closed loop of a plant and the nonlinear Youla controller (forward only).
+"""Differentiable closed loops: one step, one rollout, one window loss and its gradient.
 
-Implements the interconnection of the plant, eq. (eqn:system) of the paper,
+A closed-loop step composes the blocks of :mod:`youla_ref.blocks` and a learned model
+(:mod:`youla_ref.models`) in the order of the paper's controllers (main.tex, eq.
+``eqn:youla-ctrl``; experiments.md Secs. 2.3, 3.4, 5.2), for three architectures
+(Fig. 1 of the paper):
 
-    x_{t+1} = f(x_t, eta_t, u_t) + w_t,        y_t = h(x_t) + v_t,
+========== ===================================== ==========================================
+policy     learned model's input                 control
+========== ===================================== ==========================================
+youla      W2(ytilde), ytilde = y - C_o xhat      u = Kx xhat + Ky y + W1(model(...))
+residual   W2(y)                                  u = Kx xhat + Ky y + W1(model(...))
+blackbox   W2(y)                                  u = W1(model(...))   (no observer, no base)
+========== ===================================== ==========================================
 
-with the Youla controller K_Q, eq. (eqn:youla-ctrl),
+Step order (every signal from the state at step t; then all states update)::
 
-    s_{t+1}    = f_b(s_t, eta_t, u_t, y_t)                 base controller (eqn:base-controller)
-    xhat_{t+1} = f_o(xhat_t, eta_t, u_t, y_t)              observer (eqn:observer)
-    q_{t+1}    = f_q(q_t, eta_t, y_t - h_o(xhat_t))        Youla parameter (eqn:youla-param)
-    u_t        = k(s_t, eta_t, y_t) + h_q(q_t, eta_t, y_t - h_o(xhat_t)),
+    1 y = C x + v                      5 (s1+, utilde) = W1(s1, out)
+    2 ytilde = y - C_o xhat            6 u = Kx xhat + Ky y + utilde
+    3 (s2+, r) = W2(s2, ytilde | y)    7 xhat+ = f_o(xhat, y, u)
+    4 (q+, out) = model(q, r)          8 g = cost(x, u);  9 x+ = f(x, u) + Bw w
 
-where ytilde_t = y_t - yhat_t = y_t - h_o(xhat_t) are the innovations, eq.
-(eqn:innovations). (The paper writes the observer output map as h; it is called
-h_o here to keep it apart from the plant's h.)
+The adjoint runs 9 -> 1 (:func:`step_vjp`). A rollout stores one cache per step; its
+adjoint is a plain reversed time loop carrying the state cotangent, and the model's
+parameter cotangents are formed once per window (:func:`models.params_vjp`).
 
-Every update uses the *old* values of all signals at step t: first all outputs
-at step t are formed (y, yhat, ytilde, uhat, utilde, u), then all four states
-are updated from them. Since the states of the four blocks never feed each other
-within a step, the order of the updates does not matter.
+Symbols (``lead`` = optional ensemble axes, B = batch)
 
-This module is forward only and keeps no caches: it is the plain reference the
-differentiable (step, step_vjp) pairs are checked against.
+====== ================= ===========================================
+x      (*lead, nx, B)    plant state
+xhat   (*lead, nxo, B)   observer state (0 rows for black-box)
+s2, s1 (*lead, n, B)     input / output filter states (0 rows: none)
+q      (*lead, nq, B)    learned model state
+W      (T, *lead, nw, B) process noise, V (T, *lead, ny, B) measurement noise
+G      (T, *lead, B)     stage costs g_t
+====== ================= ===========================================
 
-Symbols
--------
-======== ============== ==================================== ======================
-symbol   shape          meaning                              paper equation
-======== ============== ==================================== ======================
-x        (nx, batch)    plant state                          (eqn:system)
-w        (nx, batch)    process disturbance                  (eqn:system)
-v        (ny, batch)    measurement noise                    (eqn:system)
-eta      (neta, batch)  known exogenous input                (eqn:system)
-y        (ny, batch)    measurement h(x) + v                 (eqn:system)
-xhat     (nxhat, batch) observer state (state estimate)      (eqn:observer)
-yhat     (ny, batch)    predicted measurement h_o(xhat)      (eqn:observer)
-ytilde   (ny, batch)    innovations y - yhat ("surprises")   (eqn:innovations)
-s        (ns, batch)    base-controller state                (eqn:base-controller)
-uhat     (nu, batch)    base control k(s, eta, y)            (eqn:base-controller)
-q        (nq, batch)    Youla-parameter state                (eqn:youla-param)
-utilde   (nu, batch)    Youla augmentation h_q(q, eta, ytilde) (eqn:youla-param)
-u        (nu, batch)    total control uhat + utilde          (eqn:youla-ctrl)
-======== ============== ==================================== ======================
-
-Memoryless or stateless blocks use a state of size zero (shape ``(0, batch)``).
+The window loss is J = (1/T) sum_t mean_B g_t (experiments.md Sec. 0.5), per model of
+the ensemble.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-__all__ = [
-    "Plant", "Observer", "BaseController", "YoulaParameter",
-    "zero_base_controller", "memoryless_youla",
-    "YoulaState", "YoulaSignals", "YoulaTrajectory",
-    "youla_step", "simulate_youla",
-]
+from . import blocks, models, tree
+from .blocks import T
 
-Array = np.ndarray
+__all__ = ["Task", "Policy", "LoopState", "initial_state", "step", "step_vjp",
+           "rollout", "rollout_vjp", "loss_and_grad", "simulate", "Trajectory",
+           "ARCHITECTURES"]
 
-
-# --------------------------------------------------------------------------- blocks
-# Each block is a frozen record of plain callables plus its sizes. The sizes are
-# needed to build zero signals (eta = 0, v = 0, empty states): an array of shape
-# (0, batch) would broadcast silently against (1, batch), so we never guess them.
-
-@dataclass(frozen=True)
-class Plant:
-    """Plant G of eq. (eqn:system): x+ = f(x, eta, u) + w, y = h(x) + v.
-
-    Attributes
-    ----------
-    f : callable ``(x (nx, B), eta (neta, B), u (nu, B)) -> (nx, B)``
-        Noise-free state update; the disturbance ``w`` is added by the loop.
-    h : callable ``(x (nx, B)) -> (ny, B)``
-        Noise-free output map; the measurement noise ``v`` is added by the loop.
-    nx, nu, ny, neta : int
-        Sizes of state, input, output and known exogenous input.
-    """
-
-    f: Callable[[Array, Array, Array], Array]
-    h: Callable[[Array], Array]
-    nx: int
-    nu: int
-    ny: int
-    neta: int = 0
+ARCHITECTURES = ("youla", "residual", "blackbox")
 
 
 @dataclass(frozen=True)
-class Observer:
-    """Observer O of eq. (eqn:observer): xhat+ = f_o(xhat, eta, u, y), yhat = h_o(xhat).
+class Task:
+    """A plant with its observer, base controller and stage cost.
 
-    Attributes
-    ----------
-    f_o : callable ``(xhat (nxhat, B), eta (neta, B), u (nu, B), y (ny, B)) -> (nxhat, B)``
-    h_o : callable ``(xhat (nxhat, B)) -> (ny, B)``
-    nxhat : int
-        Size of the observer state (often, but not necessarily, ``nx``).
+    plant, observer, cost follow the interfaces of :mod:`youla_ref.blocks`; ``base``
+    is a :class:`blocks.BaseController`. ``sample_x0(rng, batch)`` and
+    ``sample_noise(rng, batch, horizon) -> (W, V)`` draw episodes and windows in the
+    experiment's order (used by :mod:`youla_ref.train`).
     """
 
-    f_o: Callable[[Array, Array, Array, Array], Array]
-    h_o: Callable[[Array], Array]
-    nxhat: int
+    plant: Any
+    observer: Any
+    base: blocks.BaseController
+    cost: Any
+    name: str = "task"
+    sample_x0: Callable | None = None
+    sample_noise: Callable | None = None
 
 
 @dataclass(frozen=True)
-class BaseController:
-    """Base controller K_b of eq. (eqn:base-controller).
+class Policy:
+    """How the learned model is wired in: architecture and filters (W2 in, W1 out)."""
 
-    s+ = f_b(s, eta, u, y), uhat = k(s, eta, y). Note that f_b sees the *total*
-    control u (it may contain its own observer), while k sees only (s, eta, y).
+    architecture: str = "youla"
+    W2: blocks.LinearSS | None = None
+    W1: blocks.LinearSS | None = None
 
-    Attributes
-    ----------
-    f_b : callable ``(s (ns, B), eta (neta, B), u (nu, B), y (ny, B)) -> (ns, B)``
-    k : callable ``(s (ns, B), eta (neta, B), y (ny, B)) -> (nu, B)``
-    ns : int
-    """
-
-    f_b: Callable[[Array, Array, Array, Array], Array]
-    k: Callable[[Array, Array, Array], Array]
-    ns: int
+    def __post_init__(self):
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {ARCHITECTURES}, "
+                             f"got {self.architecture!r}")
 
 
 @dataclass(frozen=True)
-class YoulaParameter:
-    """Youla parameter Q of eq. (eqn:youla-param).
+class LoopState:
+    """Closed-loop state carried between steps and windows (a parameter-tree container)."""
 
-    q+ = f_q(q, eta, ytilde), utilde = h_q(q, eta, ytilde).
+    x: np.ndarray
+    xhat: np.ndarray
+    s2: np.ndarray
+    q: np.ndarray
+    s1: np.ndarray
 
-    Attributes
-    ----------
-    f_q : callable ``(q (nq, B), eta (neta, B), ytilde (ny, B)) -> (nq, B)``
-    h_q : callable ``(q (nq, B), eta (neta, B), ytilde (ny, B)) -> (nu, B)``
-    nq : int
+
+def _filter(F: blocks.LinearSS | None, n: int) -> blocks.LinearSS:
+    return blocks.identity_filter(n) if F is None else F
+
+
+def _observer_size(task: Task, policy: Policy) -> int:
+    return 0 if policy.architecture == "blackbox" else task.observer.nx
+
+
+def initial_state(task: Task, policy: Policy, m: Any, x0: np.ndarray) -> LoopState:
+    """x = x0 and every controller state 0 (observer, filters, model).
+
+    x0 : (*lead, nx, B); ``m`` is the evaluable model (from :func:`models.prepare`).
     """
-
-    f_q: Callable[[Array, Array, Array], Array]
-    h_q: Callable[[Array, Array, Array], Array]
-    nq: int
-
-
-def _empty_next(state: Array, *_: Array) -> Array:
-    """State update of a stateless block: keeps the (0, batch) state."""
-    return state
-
-
-def zero_base_controller(nu: int) -> BaseController:
-    """The base controller K_b = 0 (no state, uhat = 0 of shape (nu, batch))."""
-    def k(s: Array, eta: Array, y: Array) -> Array:
-        return np.zeros((nu, y.shape[-1]))
-    return BaseController(f_b=_empty_next, k=k, ns=0)
+    lead, B = x0.shape[:-2], x0.shape[-1]
+    n_in, nq, n_out = models.sizes(m)
+    ny = task.plant.C.shape[0]
+    W2 = _filter(policy.W2, ny)
+    W1 = _filter(policy.W1, n_out)
+    z = lambda n: np.zeros(lead + (n, B))   # noqa: E731
+    return LoopState(x=np.array(x0, dtype=np.float64), xhat=z(_observer_size(task, policy)),
+                     s2=z(W2.sizes[0]), q=z(nq), s1=z(W1.sizes[0]))
 
 
-def memoryless_youla(fn: Callable[[Array], Array]) -> YoulaParameter:
-    """A memoryless Youla parameter utilde = fn(ytilde) (nq = 0, eta ignored).
-
-    Parameters
-    ----------
-    fn : callable ``(ytilde (ny, B)) -> (nu, B)``
-    """
-    def h_q(q: Array, eta: Array, ytilde: Array) -> Array:
-        return fn(ytilde)
-    return YoulaParameter(f_q=_empty_next, h_q=h_q, nq=0)
+class StepSignals(NamedTuple):
+    y: np.ndarray
+    ytilde: np.ndarray
+    r: np.ndarray
+    u: np.ndarray
+    g: np.ndarray
 
 
-# --------------------------------------------------------------------------- records
-
-class YoulaState(NamedTuple):
-    """Closed-loop state at one time step: plant and controller (s, xhat, q)."""
-
-    x: Array     # (nx, batch)
-    xhat: Array  # (nxhat, batch)
-    s: Array     # (ns, batch)
-    q: Array     # (nq, batch)
+class StepCache(NamedTuple):
+    model: Any
+    observer: Any
+    cost: Any
+    plant: Any
+    W2: Any
+    W1: Any
 
 
-class YoulaSignals(NamedTuple):
-    """Signals formed at step t from the state at step t (before the update)."""
-
-    y: Array       # (ny, batch)
-    yhat: Array    # (ny, batch)
-    ytilde: Array  # (ny, batch)
-    uhat: Array    # (nu, batch)
-    utilde: Array  # (nu, batch)
-    u: Array       # (nu, batch)
-
-
-class YoulaTrajectory(NamedTuple):
-    """Time-first trajectories of a closed-loop rollout of T steps.
-
-    States have T + 1 entries (index 0 is the initial condition); signals formed
-    during a step have T entries, entry t computed from state entry t.
-    """
-
-    x: Array       # (T+1, nx, batch)
-    xhat: Array    # (T+1, nxhat, batch)
-    s: Array       # (T+1, ns, batch)
-    q: Array       # (T+1, nq, batch)
-    y: Array       # (T, ny, batch)
-    yhat: Array    # (T, ny, batch)
-    ytilde: Array  # (T, ny, batch)
-    uhat: Array    # (T, nu, batch)
-    utilde: Array  # (T, nu, batch)
-    u: Array       # (T, nu, batch)
-
-
-# --------------------------------------------------------------------------- step
-
-def youla_step(
-    plant: Plant,
-    observer: Observer,
-    base: BaseController,
-    youla: YoulaParameter,
-    state: YoulaState,
-    w: Array,
-    eta: Array | None = None,
-    v: Array | None = None,
-) -> tuple[YoulaState, YoulaSignals]:
-    """One step of the plant in closed loop with the Youla controller.
-
-    Implements eqs. (eqn:system), (eqn:innovations) and (eqn:youla-ctrl) of the
-    paper: all signals at step t come from the state at step t, then every state
-    is updated with these old values.
-
-    Parameters
-    ----------
-    plant, observer, base, youla : Plant, Observer, BaseController, YoulaParameter
-    state : YoulaState
-        ``x (nx, B)``, ``xhat (nxhat, B)``, ``s (ns, B)``, ``q (nq, B)`` at step t.
-    w : ndarray, shape (nx, B)
-        Process disturbance at step t.
-    eta : ndarray, shape (neta, B), optional
-        Known exogenous input at step t; zero if omitted.
-    v : ndarray, shape (ny, B), optional
-        Measurement noise at step t; zero if omitted.
+def step(task: Task, policy: Policy, m: Any, state: LoopState, w: np.ndarray, v: np.ndarray):
+    """One closed-loop step (order in the module docstring).
 
     Returns
     -------
-    state_next : YoulaState
-        The state at step t + 1.
-    signals : YoulaSignals
-        ``y, yhat, ytilde (ny, B)`` and ``uhat, utilde, u (nu, B)`` at step t.
+    state_next : LoopState, signals : StepSignals (y, ytilde, r, u, g), cache : StepCache
     """
-    x, xhat, s, q = state
-    batch = x.shape[-1]
-    if eta is None:
-        eta = np.zeros((plant.neta, batch))
-    if v is None:
-        v = np.zeros((plant.ny, batch))
+    arch = policy.architecture
+    ny = task.plant.C.shape[0]
+    W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, models.sizes(m)[2])
+    y = task.plant.C @ state.x + v                                     # 1 (ny, B)
+    if arch == "blackbox":
+        ytilde = y
+    else:
+        ytilde = y - task.observer.C @ state.xhat                      # 2 innovation
+    s2_next, r, c_w2 = W2.step(state.s2, ytilde if arch == "youla" else y)   # 3
+    q_next, out, c_model = models.step(m, state.q, r)                  # 4
+    s1_next, utilde, c_w1 = W1.step(state.s1, out)                     # 5
+    if arch == "blackbox":
+        u = utilde                                                     # 6
+        xhat_next, c_obs = state.xhat, None
+    else:
+        u = task.base.Kx @ state.xhat + task.base.Ky @ y + utilde      # 6
+        xhat_next, c_obs = task.observer.step(state.xhat, y, u)        # 7
+    g, c_cost = task.cost.stage(state.x, u)                            # 8
+    x_next, c_plant = task.plant.step(state.x, u, w)                   # 9
+    state_next = LoopState(x=x_next, xhat=xhat_next, s2=s2_next, q=q_next, s1=s1_next)
+    return (state_next, StepSignals(y, ytilde, r, u, g),
+            StepCache(c_model, c_obs, c_cost, c_plant, c_w2, c_w1))
 
-    y = plant.h(x) + v                      # (ny, B)
-    yhat = observer.h_o(xhat)               # (ny, B)
-    ytilde = y - yhat                       # (ny, B) the "surprise"
-    uhat = base.k(s, eta, y)                # (nu, B)
-    utilde = youla.h_q(q, eta, ytilde)      # (nu, B)
-    u = uhat + utilde                       # (nu, B)
 
-    # All four updates read the step-t values above, never each other's new state.
-    x_next = plant.f(x, eta, u) + w         # (nx, B)
-    xhat_next = observer.f_o(xhat, eta, u, y)
-    s_next = base.f_b(s, eta, u, y)
-    q_next = youla.f_q(q, eta, ytilde)
-
-    return (YoulaState(x_next, xhat_next, s_next, q_next),
-            YoulaSignals(y, yhat, ytilde, uhat, utilde, u))
-
-
-# --------------------------------------------------------------------------- rollout
-
-def simulate_youla(
-    plant: Plant,
-    observer: Observer,
-    base: BaseController,
-    youla: YoulaParameter,
-    x0: Array,
-    xhat0: Array,
-    W: Array,
-    eta: Array | None = None,
-    V: Array | None = None,
-    s0: Array | None = None,
-    q0: Array | None = None,
-) -> YoulaTrajectory:
-    """Roll the closed loop forward for T = ``W.shape[0]`` steps.
+def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
+             g_bar: np.ndarray, cache: StepCache):
+    """Adjoint of :func:`step`, run 9 -> 1.
 
     Parameters
     ----------
-    plant, observer, base, youla : Plant, Observer, BaseController, YoulaParameter
-    x0 : ndarray, shape (nx, B)
-        Initial plant state.
-    xhat0 : ndarray, shape (nxhat, B)
-        Initial observer state.
-    W : ndarray, shape (T, nx, B)
-        Process disturbances, time-first.
-    eta : ndarray, shape (T, neta, B), optional
-        Known exogenous inputs; zero if omitted.
-    V : ndarray, shape (T, ny, B), optional
-        Measurement noise; zero if omitted.
-    s0 : ndarray, shape (ns, B), optional
-        Initial base-controller state; zero if omitted.
-    q0 : ndarray, shape (nq, B), optional
-        Initial Youla-parameter state; zero if omitted.
+    state_next_bar : LoopState of cotangents of the next state
+    g_bar : (*lead, B) cotangent of the stage cost
 
     Returns
     -------
-    YoulaTrajectory
-        States of shape ``(T+1, n, B)`` and step signals of shape ``(T, n, B)``.
+    state_bar : LoopState
+    model_terms : (q_next_bar, out_bar, aux) for :func:`models.params_vjp`
     """
-    x0 = np.asarray(x0, dtype=float)
-    xhat0 = np.asarray(xhat0, dtype=float)
-    W = np.asarray(W, dtype=float)
-    horizon, _, batch = W.shape
-    if s0 is None:
-        s0 = np.zeros((base.ns, batch))
-    if q0 is None:
-        q0 = np.zeros((youla.nq, batch))
+    arch = policy.architecture
+    ny = task.plant.C.shape[0]
+    W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, models.sizes(m)[2])
+    # 9 x+ = f(x, u) + Bw w
+    x_bar, u_bar = task.plant.step_vjp(state_next_bar.x, cache.plant)
+    # 8 g = cost(x, u): x and u also feed the plant, cotangents add
+    x_bar_c, u_bar_c = task.cost.stage_vjp(g_bar, cache.cost)
+    x_bar = x_bar + x_bar_c
+    u_bar = u_bar + u_bar_c
+    if arch == "blackbox":
+        xhat_bar = state_next_bar.xhat
+        y_bar = np.zeros(x_bar.shape[:-2] + (ny, x_bar.shape[-1]))
+    else:
+        # 7 xhat+ = f_o(xhat, y, u)
+        xhat_bar, y_bar, u_bar_o = task.observer.step_vjp(state_next_bar.xhat, cache.observer)
+        u_bar = u_bar + u_bar_o
+        # 6 u = Kx xhat + Ky y + utilde
+        xhat_bar = xhat_bar + T(task.base.Kx) @ u_bar
+        y_bar = y_bar + T(task.base.Ky) @ u_bar
+    utilde_bar = u_bar
+    # 5 W1
+    s1_bar, out_bar = W1.step_vjp(state_next_bar.s1, utilde_bar, cache.W1)
+    # 4 model (signal part; its parameter part is summed over the window later)
+    q_bar, r_bar, aux = models.step_vjp_signals(cache.model, state_next_bar.q, out_bar)
+    # 3 W2
+    s2_bar, e_bar = W2.step_vjp(state_next_bar.s2, r_bar, cache.W2)
+    # 2 ytilde = y - C_o xhat  (youla);  residual and black-box feed y itself
+    if arch == "youla":
+        y_bar = y_bar + e_bar
+        xhat_bar = xhat_bar - T(task.observer.C) @ e_bar
+    else:
+        y_bar = y_bar + e_bar
+    # 1 y = C x + v
+    x_bar = x_bar + T(task.plant.C) @ y_bar
+    state_bar = LoopState(x=x_bar, xhat=xhat_bar, s2=s2_bar, q=q_bar, s1=s1_bar)
+    return state_bar, (state_next_bar.q, out_bar, aux)
 
-    state = YoulaState(x0, xhat0, np.asarray(s0, dtype=float), np.asarray(q0, dtype=float))
-    states = [state]
-    signals = []
+
+class RolloutCache(NamedTuple):
+    task: Task
+    policy: Policy
+    m: Any
+    steps: list
+    state0: LoopState
+
+
+def _check_noise(task: Task, state0: LoopState, W: np.ndarray, V: np.ndarray) -> int:
+    nx, nu, nw, ny = task.plant.sizes
+    lead, B = state0.x.shape[:-2], state0.x.shape[-1]
+    for name, A, n in (("W", W, nw), ("V", V, ny)):
+        if not isinstance(A, np.ndarray) or A.ndim != len(lead) + 3 \
+                or A.shape[1:] != lead + (n, B):
+            raise ValueError(f"{name} must have shape (T, *{lead}, {n}, {B}), got "
+                             f"{getattr(A, 'shape', type(A).__name__)}")
+        if not np.all(np.isfinite(A)):
+            raise ValueError(f"{name} has non-finite entries")
+    if W.shape[0] != V.shape[0] or W.shape[0] == 0:
+        raise ValueError(f"W and V need the same horizon T >= 1, got {W.shape[0]}, {V.shape[0]}")
+    return W.shape[0]
+
+
+def rollout(task: Task, policy: Policy, m: Any, state0: LoopState, W: np.ndarray,
+            V: np.ndarray):
+    """T steps from ``state0``, storing the caches for :func:`rollout_vjp`.
+
+    Returns
+    -------
+    G : (T, *lead, B) stage costs, state_T : LoopState, cache : RolloutCache
+    """
+    horizon = _check_noise(task, state0, W, V)
+    state = state0
+    G = np.empty((horizon,) + state0.x.shape[:-2] + (state0.x.shape[-1],))
+    caches = []
     for t in range(horizon):
-        eta_t = None if eta is None else eta[t]
-        v_t = None if V is None else V[t]
-        state, sig = youla_step(plant, observer, base, youla, state, W[t], eta_t, v_t)
-        states.append(state)
-        signals.append(sig)
+        state, sig, c = step(task, policy, m, state, W[t], V[t])
+        G[t] = sig.g
+        caches.append(c)
+    return G, state, RolloutCache(task, policy, m, caches, state0)
 
-    # Stack lists of per-step records field by field into time-first arrays.
-    stacked_states = YoulaState(*(np.stack(f) for f in zip(*states)))
-    if signals:
-        stacked_signals = YoulaSignals(*(np.stack(f) for f in zip(*signals)))
-    else:  # T = 0: empty signal arrays with the right trailing shapes
-        sig0 = youla_step(plant, observer, base, youla, state,
-                          np.zeros_like(x0))[1]
-        stacked_signals = YoulaSignals(*(np.zeros((0,) + a.shape) for a in sig0))
-    return YoulaTrajectory(*stacked_states, *stacked_signals)
+
+def rollout_vjp(G_bar: np.ndarray, cache: RolloutCache, state_T_bar: LoopState | None = None):
+    """Backpropagation through time for :func:`rollout`.
+
+    Adjoint recursion, with lambda_t the LoopState cotangent at step t:
+
+        lambda_T = state_T_bar (0 by default: no gradient across windows),
+        (lambda_t, terms_t) = step_vjp(lambda_{t+1}, G_bar_t, cache_t),  t = T-1, ..., 0,
+        m_bar = params_vjp(m, {model caches}, {terms}).
+
+    Returns
+    -------
+    m_bar : model cotangent (same type as m), state0_bar : LoopState
+    """
+    task, policy, m, steps, state0 = cache
+    lam = state_T_bar if state_T_bar is not None else tree.zeros_like(_state_like(cache))
+    terms = [None] * len(steps)
+    for t in reversed(range(len(steps))):
+        lam, terms[t] = step_vjp(task, policy, m, lam, G_bar[t], steps[t])
+    q_next_bars, out_bars, auxes = zip(*terms)
+    m_bar = models.params_vjp(m, [c.model for c in steps], list(auxes), list(q_next_bars),
+                              list(out_bars))
+    return m_bar, lam
+
+
+def _state_like(cache: RolloutCache) -> LoopState:
+    return cache.state0
+
+
+def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
+                  V: np.ndarray, loss_divisor: int | None = None):
+    """Window loss J = (1/T) sum_t mean_B g_t and its gradient in the *direct* parameters.
+
+    Parameters
+    ----------
+    theta : trainable parameters (ren.DirectREN, lstm/mlp params; optional ensemble axis)
+    state0 : carried LoopState (detached: no gradient flows into it)
+    W, V : (T, *lead, nw, B), (T, *lead, ny, B) noise, given explicitly
+    loss_divisor : divide the summed cost by this instead of T. Only to reproduce the
+        authors' last-window bug (experiments.md Sec. 0.10: T_ep instead of T_w).
+
+    Returns
+    -------
+    loss : (*lead,) window loss per model, theta_bar : same tree as theta (gradient of
+        the sum of the ensemble's losses, i.e. each model's own gradient),
+        state_T : LoopState to carry into the next window
+    """
+    m, prep_cache = models.prepare(theta)                 # once per window
+    G, state_T, cache = rollout(task, policy, m, state0, W, V)
+    horizon, batch = G.shape[0], G.shape[-1]
+    divisor = horizon if loss_divisor is None else loss_divisor
+    loss = G.sum(axis=0).mean(axis=-1) / divisor
+    G_bar = np.full(G.shape, 1.0 / (divisor * batch))
+    m_bar, _ = rollout_vjp(G_bar, cache)
+    theta_bar = models.prepare_vjp(m_bar, prep_cache)
+    return loss, theta_bar, state_T
+
+
+class Trajectory(NamedTuple):
+    """Forward-only rollout record (time-first)."""
+
+    x: np.ndarray        # (T + 1, *lead, nx, B)
+    xhat: np.ndarray     # (T + 1, *lead, nxo, B)
+    u: np.ndarray        # (T, *lead, nu, B)
+    y: np.ndarray        # (T, *lead, ny, B)
+    g: np.ndarray        # (T, *lead, B)
+    state_T: LoopState
+
+
+def simulate(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
+             V: np.ndarray, prepared: bool = False) -> Trajectory:
+    """Forward-only rollout for plots and long tests: no caches are kept.
+
+    ``theta`` are trainable parameters (prepared here) or, with ``prepared=True``, an
+    evaluable model.
+    """
+    m = theta if prepared else models.prepare(theta)[0]
+    horizon = _check_noise(task, state0, W, V)
+    lead, B = state0.x.shape[:-2], state0.x.shape[-1]
+    nx, nu, nw, ny = task.plant.sizes
+    X = np.empty((horizon + 1,) + lead + (nx, B))
+    Xhat = np.empty((horizon + 1,) + state0.xhat.shape)
+    U = np.empty((horizon,) + lead + (nu, B))
+    Y = np.empty((horizon,) + lead + (ny, B))
+    G = np.empty((horizon,) + lead + (B,))
+    X[0], Xhat[0] = state0.x, state0.xhat
+    state = state0
+    for t in range(horizon):
+        state, sig, _ = step(task, policy, m, state, W[t], V[t])
+        X[t + 1], Xhat[t + 1], U[t], Y[t], G[t] = state.x, state.xhat, sig.u, sig.y, sig.g
+    return Trajectory(X, Xhat, U, Y, G, state)

@@ -1,181 +1,262 @@
 """Example 1 of the paper: loss of contraction under a nonlinear Youla controller.
 
-Implements Example ex:counter-example-1 (Fig 3): a scalar plant, an exact copy of
-it as the observer, the base controller K_b = 0 and a memoryless Youla parameter.
-Each part is contracting and Lipschitz, yet with a constant disturbance w = 2 the
-closed loop has two distinct steady states (a period-3 cycle and a fixed point)
-depending on the initial condition, so it is neither contracting nor Lipschitz.
+Implements Example ex:counter-example-1 (Fig 3; experiments.md Sec. 1): a scalar plant,
+an exact disturbance-free copy of it as the observer, the base controller K_b = 0 and
+a memoryless Youla parameter Q. Each part is contracting and Lipschitz, yet with a
+constant disturbance w = 2 the closed loop has two distinct steady states (a period-3
+cycle and a fixed point) depending on the initial condition, so it is neither
+contracting nor Lipschitz.
 
-Symbols (scalar system, batch on the last axis)
------------------------------------------------
-======= ========== ====================================== =====================
-symbol  shape      meaning                                paper equation
-======= ========== ====================================== =====================
-x       (1, batch) plant state, y = x                     (eq:example-1-sys)
-w       (1, batch) unknown disturbance (constant here)    (eq:example-1-sys)
-eta     (1, batch) known reference, eta = 0 in Fig 3      (eq:example-1-sys)
-u       (1, batch) control input u = uhat + utilde        (eqn:youla-ctrl)
-xhat    (1, batch) observer state, yhat = xhat            (eq:example-1-obs)
-ytilde  (1, batch) innovation y - yhat                    (eqn:innovations)
-uhat    (1, batch) base control, K_b = 0                  Example 1
-utilde  (1, batch) Q(ytilde) = min(2.5 - 5 ytilde, 0)     (eq:example-Q)
-======= ========== ====================================== =====================
+The system is written with the block interfaces of :mod:`youla_ref.blocks` and run by
+the same closed-loop engine as every other experiment (:mod:`youla_ref.closed_loop`),
+with Q as a fixed :class:`youla_ref.models.StaticMap`. The known reference eta is
+identically zero in the paper and is left out.
 
-Also provides the measurement-noise variant of the authors' code (spec 1.4, not
-in the paper): y = x + v, the observer puts the measurement inside the
-nonlinearity, xhat+ = 0.5|y| + (u - eta), and Q has gain 1.5 instead of 5.
+Symbols (scalar system, ``lead`` = optional leading ensemble axes, batch last)
+
+======= ================ ========================================== =====================
+symbol  shape            meaning                                    paper equation
+======= ================ ========================================== =====================
+x       (*lead, 1, B)    plant state, y = C x (+ v) with C = [[1]]  (eq:example-1-sys)
+w       (*lead, 1, B)    disturbance (constant in Fig 3)            (eq:example-1-sys)
+u       (*lead, 1, B)    control u = K_b + utilde, K_b = 0          (eqn:youla-ctrl)
+xhat    (*lead, 1, B)    observer state, yhat = xhat                (eq:example-1-obs)
+ytilde  (*lead, 1, B)    innovation y - yhat                        (eqn:innovations)
+utilde  (*lead, 1, B)    Q(ytilde) = min(2.5 - 5 ytilde, 0)         (eq:example-Q)
+======= ================ ========================================== =====================
+
+Subgradients follow spec 0.12: d|x|/dx = sign(x) with sign(0) = 0, and
+d min(a, 0)/da = 1 if a < 0 else 0.
+
+Also the measurement-noise variant of the authors' code (spec 1.4, not in the paper):
+y = x + v, the observer puts the measurement inside the nonlinearity,
+xhat+ = 0.5|y| + u, and Q has gain 1.5 instead of 5.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from functools import partial
+from typing import NamedTuple
+
 import numpy as np
 
-from youla_ref.closed_loop import (
-    BaseController, Observer, Plant, YoulaParameter, YoulaTrajectory,
-    memoryless_youla, simulate_youla, zero_base_controller,
-)
+from youla_ref import closed_loop, models
+from youla_ref.blocks import BaseController, QuadraticCost
 
-__all__ = [
-    "plant_f", "plant_h", "observer_f", "observer_h", "observer_f_measured", "Q",
-    "PLANT", "OBSERVER", "BASE", "YOULA",
-    "OBSERVER_NOISY", "YOULA_NOISY",
-    "IC_A", "IC_B", "DISTURBANCES", "IC_A_NOISY", "IC_B_NOISY", "NOISE_LEVELS",
-    "N_SAMPLES", "simulate", "simulate_noisy",
-]
+__all__ = ["Example1Plant", "Example1Observer", "MeasuredObserver", "base_controller",
+           "youla_q", "youla_q_vjp", "youla_map", "task", "simulate", "simulate_noisy",
+           "Q_GAIN", "Q_GAIN_NOISY", "Q_THRESHOLD", "IC_A", "IC_B", "DISTURBANCES",
+           "IC_A_NOISY", "IC_B_NOISY", "NOISE_LEVELS", "N_SAMPLES"]
 
 # Fig 3 setup (spec 1.2): arrays of 25 samples, i.e. 24 updates.
 N_SAMPLES = 25
-IC_A = (-1.0, 0.0)  # trajectory a: (x0, xhat0)
-IC_B = (0.0, -1.0)  # trajectory b: (x0, xhat0)
-DISTURBANCES = (2.0, 0.0)  # constant w, in the order Fig 3 draws them
+IC_A = (-1.0, 0.0)          # trajectory a: (x0, xhat0)
+IC_B = (0.0, -1.0)          # trajectory b: (x0, xhat0)
+DISTURBANCES = (2.0, 0.0)   # constant w, in the order Fig 3 draws them
 
 # Measurement-noise variant (spec 1.4).
 IC_A_NOISY = (0.0, -1.5)
 IC_B_NOISY = (-1.0, 0.5)
-NOISE_LEVELS = (1.0, 0.0)  # constant v, in drawing order
+NOISE_LEVELS = (1.0, 0.0)   # constant v, in drawing order
+Q_GAIN_NOISY = 1.5
+
+Q_GAIN = 5.0        # Lipschitz constant of Q, eq. (eq:example-Q)
+Q_THRESHOLD = 0.5   # Q(ytilde) = Q_GAIN (Q_THRESHOLD - ytilde) for ytilde >= Q_THRESHOLD, else 0
 
 
-def plant_f(x: np.ndarray, eta: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Noise-free plant update 0.5|x| + (u - eta), eq. (eq:example-1-sys).
+def _one() -> np.ndarray:
+    return np.array([[1.0]])
+
+
+class AbsCache(NamedTuple):
+    sign: np.ndarray  # (*lead, 1, B), sign of the argument of |.| (sign(0) = 0)
+
+
+@dataclass(frozen=True)
+class Example1Plant:
+    """x_{t+1} = 0.5 |x_t| + u_t + w_t, y_t = x_t (+ v_t), eq. (eq:example-1-sys), eta = 0.
+
+    Sizes (nx, nu, nw, ny) = (1, 1, 1, 1).
+    """
+
+    C: np.ndarray = field(default_factory=_one, init=False, repr=False)
+
+    @property
+    def sizes(self) -> tuple[int, int, int, int]:
+        """(nx, nu, nw, ny)."""
+        return 1, 1, 1, 1
+
+    def step(self, x: np.ndarray, u: np.ndarray, w: np.ndarray):
+        """One plant update.
+
+        Parameters
+        ----------
+        x, u, w : ndarray, shape (*lead, 1, B)
+
+        Returns
+        -------
+        x_next : ndarray, shape (*lead, 1, B)
+        cache : AbsCache
+        """
+        x_next = 0.5 * np.abs(x) + u + w
+        return x_next, AbsCache(np.sign(x))
+
+    def step_vjp(self, x_next_bar: np.ndarray, cache: AbsCache):
+        """(x_bar, u_bar) = (0.5 sign(x) x_next_bar, x_next_bar).
+
+        Parameters
+        ----------
+        x_next_bar : ndarray, shape (*lead, 1, B)
+        cache : AbsCache
+
+        Returns
+        -------
+        x_bar, u_bar : ndarray, shape (*lead, 1, B)
+        """
+        x_bar = 0.5 * cache.sign * x_next_bar   # undoes 0.5 |x|
+        u_bar = x_next_bar                      # u enters additively
+        return x_bar, u_bar
+
+
+@dataclass(frozen=True)
+class Example1Observer:
+    """xhat_{t+1} = 0.5 |xhat_t| + u_t, yhat = xhat, eq. (eq:example-1-obs), eta = 0.
+
+    A disturbance-free copy of the plant; the measurement y is not used, so its
+    cotangent is zero.
+    """
+
+    C: np.ndarray = field(default_factory=_one, init=False, repr=False)
+
+    @property
+    def nx(self) -> int:
+        return 1
+
+    def step(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray):
+        """One observer update.
+
+        Parameters
+        ----------
+        xhat, y, u : ndarray, shape (*lead, 1, B)
+
+        Returns
+        -------
+        xhat_next : ndarray, shape (*lead, 1, B)
+        cache : AbsCache
+        """
+        xhat_next = 0.5 * np.abs(xhat) + u
+        return xhat_next, AbsCache(np.sign(xhat))
+
+    def step_vjp(self, xhat_next_bar: np.ndarray, cache: AbsCache):
+        """(xhat_bar, y_bar, u_bar) = (0.5 sign(xhat) xhat_next_bar, 0, xhat_next_bar).
+
+        Parameters
+        ----------
+        xhat_next_bar : ndarray, shape (*lead, 1, B)
+        cache : AbsCache
+
+        Returns
+        -------
+        xhat_bar, y_bar, u_bar : ndarray, shape (*lead, 1, B)
+            y_bar has xhat's shape because ny = nxhat = 1.
+        """
+        xhat_bar = 0.5 * cache.sign * xhat_next_bar   # undoes 0.5 |xhat|
+        y_bar = np.zeros_like(xhat_next_bar)          # y does not enter
+        u_bar = xhat_next_bar                         # u enters additively
+        return xhat_bar, y_bar, u_bar
+
+
+def base_controller() -> BaseController:
+    """K_b = 0 (spec 1.1): Kx = Ky = [[0]]."""
+    return BaseController(Kx=np.zeros((1, 1)), Ky=np.zeros((1, 1)))
+
+
+def youla_q(ytilde: np.ndarray, gain: float = Q_GAIN) -> np.ndarray:
+    """Memoryless Youla parameter Q(ytilde) = min(2.5 - 5 ytilde, 0), eq. (eq:example-Q).
 
     Parameters
     ----------
-    x, eta, u : ndarray, shape (1, batch)
+    ytilde : ndarray, shape (*lead, 1, B)
 
     Returns
     -------
-    ndarray, shape (1, batch)
-        x_{t+1} before the disturbance w_t is added.
+    utilde : ndarray, shape (*lead, 1, B)
     """
-    return 0.5 * np.abs(x) + (u - eta)
+    return np.minimum(gain * (Q_THRESHOLD - ytilde), 0.0)
 
 
-def plant_h(x: np.ndarray) -> np.ndarray:
-    """Plant output y = x (the loop adds measurement noise v, zero in the paper)."""
-    return x
+def youla_q_vjp(ytilde: np.ndarray, out_bar: np.ndarray, gain: float = Q_GAIN) -> np.ndarray:
+    """ytilde_bar of :func:`youla_q`: -5 out_bar where 2.5 - 5 ytilde < 0, else 0.
 
-
-def observer_f(xhat: np.ndarray, eta: np.ndarray, u: np.ndarray,
-               y: np.ndarray) -> np.ndarray:
-    """Observer update 0.5|xhat| + (u - eta), eq. (eq:example-1-obs).
-
-    A copy of the plant without the disturbance; the measurement y is unused.
-    All arrays have shape (1, batch).
-    """
-    return 0.5 * np.abs(xhat) + (u - eta)
-
-
-def observer_h(xhat: np.ndarray) -> np.ndarray:
-    """Observer output yhat = xhat, eq. (eq:example-1-obs)."""
-    return xhat
-
-
-def observer_f_measured(xhat: np.ndarray, eta: np.ndarray, u: np.ndarray,
-                        y: np.ndarray) -> np.ndarray:
-    """Observer of the measurement-noise variant: 0.5|y| + (u - eta) (spec 1.4).
-
-    The measurement y = x + v replaces xhat inside the nonlinearity, so the
-    observer state is unused. All arrays have shape (1, batch).
-    """
-    return 0.5 * np.abs(y) + (u - eta)
-
-
-def Q(ytilde: np.ndarray, gain: float = 5.0) -> np.ndarray:
-    """Memoryless Youla parameter min(gain (0.5 - ytilde), 0), eq. (eq:example-Q).
-
-    With the paper's gain 5 this is min(2.5 - 5 ytilde, 0): zero for ytilde < 0.5
-    and a steep negative feedback above. It is Lipschitz with constant ``gain``.
+    Q is memoryless and its only intermediate is its input, so the input itself
+    plays the role of the cache (hence the argument order, input first).
 
     Parameters
     ----------
-    ytilde : ndarray, shape (1, batch)
-    gain : float
-        5 in the paper, 1.5 in the measurement-noise variant (spec 1.4).
+    ytilde : ndarray, shape (*lead, 1, B)
+    out_bar : ndarray, shape (*lead, 1, B)
 
     Returns
     -------
-    ndarray, shape (1, batch)
-        The augmenting control utilde.
+    ytilde_bar : ndarray, shape (*lead, 1, B)
     """
-    return np.minimum(gain * (0.5 - ytilde), 0.0)
+    active = gain * (Q_THRESHOLD - ytilde) < 0.0       # d min(a, 0)/da = [a < 0]
+    return -gain * active * out_bar
 
 
-PLANT = Plant(f=plant_f, h=plant_h, nx=1, nu=1, ny=1, neta=1)
-OBSERVER = Observer(f_o=observer_f, h_o=observer_h, nxhat=1)
-BASE: BaseController = zero_base_controller(nu=1)
-YOULA: YoulaParameter = memoryless_youla(Q)
+@dataclass(frozen=True)
+class MeasuredObserver:
+    """Spec 1.4 variant: xhat_{t+1} = 0.5 |y_t| + u_t with y = x + v, yhat = xhat."""
 
-OBSERVER_NOISY = Observer(f_o=observer_f_measured, h_o=observer_h, nxhat=1)
-YOULA_NOISY: YoulaParameter = memoryless_youla(lambda ytilde: Q(ytilde, gain=1.5))
+    C: np.ndarray = field(default_factory=_one, init=False, repr=False)
+
+    @property
+    def nx(self) -> int:
+        return 1
+
+    def step(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray):
+        return 0.5 * np.abs(y) + u, AbsCache(np.sign(y))
+
+    def step_vjp(self, xhat_next_bar: np.ndarray, cache: AbsCache):
+        """(xhat_bar, y_bar, u_bar) = (0, 0.5 sign(y) xhat_next_bar, xhat_next_bar)."""
+        return np.zeros_like(xhat_next_bar), 0.5 * cache.sign * xhat_next_bar, xhat_next_bar
 
 
-def _initial_columns(ics: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Stack (x0, xhat0) pairs into x0, xhat0 of shape (1, batch) each."""
-    pairs = np.asarray(ics, dtype=float)  # (batch, 2)
-    return pairs[:, 0][None, :], pairs[:, 1][None, :]
+def youla_map(gain: float = Q_GAIN) -> models.StaticMap:
+    """Q as a fixed model for the closed-loop engine."""
+    return models.StaticMap(partial(youla_q, gain=gain), partial(youla_q_vjp, gain=gain), 1, 1)
 
 
-def simulate(w: float, ics: tuple[tuple[float, float], ...] = (IC_A, IC_B),
-             n_samples: int = N_SAMPLES) -> YoulaTrajectory:
+def task(measured: bool = False) -> closed_loop.Task:
+    """The Example 1 loop. Example 1 has no cost; a placeholder x^2 is recorded."""
+    observer = MeasuredObserver() if measured else Example1Observer()
+    return closed_loop.Task(Example1Plant(), observer, base_controller(),
+                            QuadraticCost(np.eye(1), np.zeros((1, 1))), "example1")
+
+
+def _run(loop: closed_loop.Task, gain: float, ics, n_samples: int, w: float, v: float):
+    pairs = np.asarray(ics, dtype=np.float64)                 # (batch, 2)
+    x0, xhat0 = pairs[:, 0][None, :], pairs[:, 1][None, :]    # (1, batch) each
+    policy = closed_loop.Policy("youla")
+    Q = youla_map(gain)
+    state0 = closed_loop.initial_state(loop, policy, Q, x0)
+    state0 = closed_loop.LoopState(x=state0.x, xhat=xhat0, s2=state0.s2, q=state0.q,
+                                   s1=state0.s1)
+    shape = (n_samples - 1, 1, pairs.shape[0])                # (T, 1, batch)
+    return closed_loop.simulate(loop, policy, Q, state0, np.full(shape, float(w)),
+                                np.full(shape, float(v)), prepared=True)
+
+
+def simulate(w: float, ics=(IC_A, IC_B), n_samples: int = N_SAMPLES) -> closed_loop.Trajectory:
     """Example 1 under a constant disturbance w (spec 1.2), one batch column per IC.
 
-    Parameters
-    ----------
-    w : float
-        The constant disturbance (2 or 0 in Fig 3).
-    ics : tuple of (x0, xhat0) pairs
-        Initial conditions; default (IC_A, IC_B), so column 0 is trajectory a.
-    n_samples : int
-        Number of samples including the initial condition (25 in Fig 3), so
-        ``n_samples - 1`` updates.
-
-    Returns
-    -------
-    YoulaTrajectory
-        ``x`` and ``xhat`` of shape (n_samples, 1, len(ics)).
+    Returns a :class:`closed_loop.Trajectory` with ``x`` and ``xhat`` of shape
+    (n_samples, 1, len(ics)); column 0 is trajectory a by default.
     """
-    x0, xhat0 = _initial_columns(ics)
-    W = np.full((n_samples - 1, 1, x0.shape[-1]), float(w))  # (T, 1, batch)
-    return simulate_youla(PLANT, OBSERVER, BASE, YOULA, x0, xhat0, W)
+    return _run(task(), Q_GAIN, ics, n_samples, w, 0.0)
 
 
-def simulate_noisy(v: float,
-                   ics: tuple[tuple[float, float], ...] = (IC_A_NOISY, IC_B_NOISY),
-                   n_samples: int = N_SAMPLES) -> YoulaTrajectory:
-    """Measurement-noise variant (spec 1.4): constant v, no process noise.
-
-    Parameters
-    ----------
-    v : float
-        The constant measurement noise (1 or 0).
-    ics : tuple of (x0, xhat0) pairs
-    n_samples : int
-
-    Returns
-    -------
-    YoulaTrajectory
-        ``x`` and ``xhat`` of shape (n_samples, 1, len(ics)).
-    """
-    x0, xhat0 = _initial_columns(ics)
-    shape = (n_samples - 1, 1, x0.shape[-1])
-    return simulate_youla(PLANT, OBSERVER_NOISY, BASE, YOULA_NOISY, x0, xhat0,
-                          W=np.zeros(shape), V=np.full(shape, float(v)))
+def simulate_noisy(v: float, ics=(IC_A_NOISY, IC_B_NOISY),
+                   n_samples: int = N_SAMPLES) -> closed_loop.Trajectory:
+    """Measurement-noise variant (spec 1.4): constant v, no process noise, gain 1.5."""
+    return _run(task(measured=True), Q_GAIN_NOISY, ics, n_samples, 0.0, v)

@@ -1,0 +1,199 @@
+"""Closed-loop BPTT (issue 3, Sec. 6): window-loss gradients for every task x
+architecture the paper trains, zero-output = base controller, ensembles.
+
+Gradient checks are directional: <grad, v> against (J(theta + h v) - J(theta - h v))/2h
+with h = 1e-6 and relative tolerance 1e-6 (tanh, smooth costs). relu policies and
+the economic cost are piecewise smooth: for them the test first asserts that no relu
+pre-activation and no cost kink (u = 0, |u| = u_max) changes sign between theta - h v,
+theta and theta + h v, so the same 1e-6 tolerance applies to a locally smooth
+function. Sizes are reduced (the code path is the paper's; only nx, nv, nh, widths
+shrink) so that finite differences stay cheap.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from youla_ref import closed_loop as cl
+from youla_ref import gradcheck, lstm, mlp, models, ren, tree
+from youla_ref.systems import cartpole, doyle, nonlinear
+
+TOL = 1e-6
+H = 1e-6
+SMALL = dict(nx=4, nv=6, nx_linear=5, nh=5, widths=(7, 6), delays=3)
+
+
+def _perturbed(theta, rng, scale):
+    """Move every parameter off its (zero-output) init so that all gradients are generic."""
+    return tree.tree_map(lambda a: a + scale * rng.standard_normal(a.shape), theta)
+
+
+def _kink_signs(task, policy, theta, state0, W, V):
+    """Signs of every relu pre-activation and economic-cost kink along the window."""
+    m, _ = models.prepare(theta)
+    _, _, cache = cl.rollout(task, policy, m, state0, W, V)
+    signs = []
+    for c in cache.steps:
+        if isinstance(c.model, ren.StepCache) and m.activation == "relu":
+            signs.append(np.sign(c.model.eq.v).ravel())
+        if isinstance(c.model, mlp.StepCache):
+            signs += [np.sign(c.model.a1).ravel(), np.sign(c.model.a2).ravel()]
+        if isinstance(c.cost, nonlinear.EconomicCostCache):
+            signs += [c.cost.sign_u.ravel(), c.cost.over.ravel().astype(float)]
+    return np.concatenate(signs) if signs else np.zeros(0)
+
+
+def _check_window_gradient(task, policy, theta, x0, W, V, seeds=(0, 1, 2)):
+    m, _ = models.prepare(theta)
+    state0 = cl.initial_state(task, policy, m, x0)
+    loss, grad, _ = cl.loss_and_grad(task, policy, theta, state0, W, V)
+    assert np.all(np.isfinite(loss))
+
+    def J(th):
+        return float(np.sum(cl.loss_and_grad(task, policy, th, state0, W, V)[0]))
+
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        v = tree.tree_map(lambda a: rng.standard_normal(a.shape), theta)
+        signs = _kink_signs(task, policy, theta, state0, W, V)
+        for s in (H, -H):
+            shifted = _kink_signs(task, policy, tree.add(theta, tree.scale(v, s)), state0, W, V)
+            assert np.array_equal(signs, shifted), "finite difference crosses a kink"
+        err, a, b = gradcheck.directional_error(J, grad, theta, rng, h=H, direction=v)
+        assert err < TOL, f"relative error {err:.2e} (analytic {a:.8g}, numeric {b:.8g})"
+    return loss
+
+
+def test_nonlinear_youla_ren():
+    rng = np.random.default_rng(0)
+    task = nonlinear.task()
+    theta = ren.ContractingREN.init(2, 4, 6, 1, rng=rng, init="long_memory", zero_output=True)
+    theta = _perturbed(theta, rng, 0.3)
+    x0 = nonlinear.sample_episode_x0(rng, 6)
+    W, V = nonlinear.sample_window_noise(rng, 6, 25)
+    _check_window_gradient(task, cl.Policy("youla"), theta, x0, W, V)
+
+
+@pytest.mark.parametrize("architecture", ["youla", "residual"])
+def test_doyle(architecture):
+    rng = np.random.default_rng(1)
+    task = doyle.task()
+    theta = _perturbed(doyle.policy_model(rng), rng, 0.3)
+    x0 = doyle.sample_episode_x0(rng, 5)
+    W, V = doyle.sample_window_noise(rng, 5, 30)
+    _check_window_gradient(task, cl.Policy(architecture), theta, x0, W, V)
+
+
+@pytest.mark.parametrize("name", cartpole.ARCHITECTURES)
+def test_cartpole(name):
+    rng = np.random.default_rng(2)
+    m_p = cartpole.masses(6)
+    task = cartpole.task(m_p)
+    policy, theta = cartpole.architecture(name, rng, **SMALL)
+    theta = _perturbed(theta, rng, 0.05 if name == "bb_mlp" else 0.3)
+    x0 = cartpole.sample_episode_x0(rng, 6)
+    W, V = cartpole.sample_window_noise(rng, 6, 25)
+    _check_window_gradient(task, policy, theta, x0, W, V)
+
+
+def test_example1_static_youla_parameter_through_the_engine():
+    """Example 1's memoryless Q runs through the same step/step_vjp (no parameters):
+    the state cotangent of the whole window against central differences in x0."""
+    from youla_ref.systems import example1
+    task, policy, Q = example1.task(), cl.Policy("youla"), example1.youla_map()
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(0.3, 2.0, (1, 4))
+    W, V = np.full((6, 1, 4), 0.7), np.zeros((6, 1, 4))
+
+    def J(x):
+        s = cl.initial_state(task, policy, Q, x)
+        return float(np.sum(cl.rollout(task, policy, Q, s, W, V)[0]))
+
+    s0 = cl.initial_state(task, policy, Q, x0)
+    G, _, cache = cl.rollout(task, policy, Q, s0, W, V)
+    _, s0_bar = cl.rollout_vjp(np.ones_like(G), cache)
+    err, _, _ = gradcheck.directional_error(J, s0_bar.x, x0, rng)
+    assert err < TOL
+
+
+# ----------------------------------------------------------------------------------
+# Zero output reproduces the base controller
+# ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["yr", "lr", "fr", "fl", "nf"])
+def test_zero_output_policy_reproduces_the_base_controller(name):
+    rng = np.random.default_rng(4)
+    task = cartpole.task(cartpole.masses(8))
+    policy, theta = cartpole.architecture(name, rng, **SMALL)
+    x0 = cartpole.sample_episode_x0(rng, 8)
+    W, V = cartpole.sample_window_noise(rng, 8, 120)
+    zero = models.zero_map()
+    base = cl.simulate(task, cl.Policy("youla"), zero,
+                       cl.initial_state(task, cl.Policy("youla"), zero, x0), W, V, prepared=True)
+    m, _ = models.prepare(theta)
+    learned = cl.simulate(task, policy, theta, cl.initial_state(task, policy, m, x0), W, V)
+    np.testing.assert_array_equal(learned.x, base.x)
+    np.testing.assert_array_equal(learned.u, base.u)
+    np.testing.assert_array_equal(learned.g, base.g)
+
+
+def test_zero_output_nonlinear_and_doyle():
+    rng = np.random.default_rng(5)
+    for task, theta, x0, (W, V) in [
+            (nonlinear.task(), nonlinear.policy_model(rng), nonlinear.sample_episode_x0(rng, 4),
+             nonlinear.sample_window_noise(rng, 4, 50)),
+            (doyle.task(), doyle.policy_model(rng), doyle.sample_episode_x0(rng, 4),
+             doyle.sample_window_noise(rng, 4, 50))]:
+        for arch in ("youla", "residual"):
+            zero = models.zero_map(1 if task.name == "doyle" else 2)
+            p = cl.Policy(arch)
+            base = cl.simulate(task, p, zero, cl.initial_state(task, p, zero, x0), W, V,
+                               prepared=True)
+            m, _ = models.prepare(theta)
+            tr = cl.simulate(task, p, theta, cl.initial_state(task, p, m, x0), W, V)
+            np.testing.assert_array_equal(tr.x, base.x)
+            np.testing.assert_array_equal(tr.g, base.g)
+
+
+# ----------------------------------------------------------------------------------
+# Ensembles
+# ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["yr", "fl", "bb_mlp"])
+def test_ensemble_window_equals_separate_windows(name):
+    S = 3
+    task = cartpole.task(cartpole.masses(5))
+    rngs = [np.random.default_rng(10 + s) for s in range(S)]
+    policy, theta_e = cartpole.architecture(name, rngs, ensemble=S, **SMALL)
+    noise = tree.tree_map(lambda a: 0.2 * np.random.default_rng(9).standard_normal(a.shape), theta_e)
+    theta_e = tree.add(theta_e, noise)
+    draws = [cartpole.sample_window_noise(np.random.default_rng(20 + s), 5, 15) for s in range(S)]
+    W = np.stack([d[0] for d in draws], axis=1)
+    V = np.stack([d[1] for d in draws], axis=1)
+    x0 = np.stack([cartpole.sample_episode_x0(np.random.default_rng(30 + s), 5) for s in range(S)])
+    m_e, _ = models.prepare(theta_e)
+    loss_e, grad_e, state_e = cl.loss_and_grad(task, policy, theta_e, cl.initial_state(task, policy, m_e, x0), W, V)
+    for s in range(S):
+        _, theta_s = cartpole.architecture(name, np.random.default_rng(10 + s), **SMALL)
+        theta_s = tree.add(theta_s, tree.tree_map(lambda a: a[s], noise))
+        m_s, _ = models.prepare(theta_s)
+        loss_s, grad_s, state_s = cl.loss_and_grad(task, policy, theta_s,
+                                                   cl.initial_state(task, policy, m_s, x0[s]),
+                                                   W[:, s], V[:, s])
+        np.testing.assert_allclose(loss_e[s], loss_s, rtol=1e-12)
+        for (n, a), (_, b) in zip(tree.leaves(grad_e), tree.leaves(grad_s)):
+            np.testing.assert_allclose(a[s], b, rtol=1e-9, atol=1e-12, err_msg=n)
+        np.testing.assert_allclose(state_e.x[s], state_s.x, rtol=1e-12, atol=1e-14)
+
+
+def test_bad_noise_shapes_raise():
+    task = doyle.task()
+    theta = doyle.policy_model(np.random.default_rng(0))
+    m, _ = models.prepare(theta)
+    s0 = cl.initial_state(task, cl.Policy(), m, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"W must have shape \(T, \*\(\), 1, 3\)"):
+        cl.loss_and_grad(task, cl.Policy(), theta, s0, np.zeros((5, 2, 3)), np.zeros((5, 1, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        cl.loss_and_grad(task, cl.Policy(), theta, s0, np.full((5, 1, 3), np.nan), np.zeros((5, 1, 3)))
+    with pytest.raises(ValueError, match="architecture"):
+        cl.Policy("feedforward")

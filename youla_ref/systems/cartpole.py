@@ -1,0 +1,496 @@
+"""Linearised cart-pole with uncertain pole mass (Figs 9-12): plant, LQG, W2 filters.
+
+Implements spec Sec. 4.1 (plant, one pole mass per batch column), 4.2 (the LTI base
+LQG designed at the nominal mass), 4.3 (the hard-coded discrete W2 filters, and the
+continuous W2 they were discretised from), 4.4 (the base-controlled loop G_Delta and
+the gain bounds), 5.3 (training draws) and 5.4 (the training-time test set). The
+closed-loop step (spec 5.2) composes the blocks built here::
+
+    y = C x + v ;  ytilde = y - C xhat ;  (s+, r) = W2(s, ytilde or y)
+    (q+, utilde) = policy(q, r) ;  u = -K xhat + utilde
+    xhat+ = A_nom xhat + B u + L ytilde ;  g = x^T diag(1, 0, 1, 0) x + u^2
+    x+ = A(m_p) x + B u + w           (per batch column: its own pole mass)
+
+Symbols
+-------
+=========== ============== ========================================== ========
+symbol      shape          meaning                                    spec
+=========== ============== ========================================== ========
+x           (4, B)         [x_c, xdot_c, theta, thetadot]             4.1
+A(m_p)      (4, 4) or      I + dt A_c(m_p), forward Euler, dt = 0.02  4.1
+            (B, 4, 4)      (one per batch column)
+A_nom       (4, 4)         A(0.2), used by the observer               4.1, 4.2
+B           (4, 1)         dt [0; 1/m_c; 0; -1/m_c]                   4.1
+C           (1, 4)         [1, 0, 0, 0] (cart position only)          4.1
+w           (4, B)         added to every state (Bw = I4), var 2e-5   4.1
+v           (1, B)         measurement noise, var 5e-3                4.1
+K           (1, 4)         LQR gain at A_nom                          4.2
+L           (4, 1)         predictor gain at A_nom, robust design     4.2
+A_F, B_F,   (4, 4), (4, 1) hard-coded ZOH W2 filters                  4.3
+C_F, D_F    (1, 4), (1, 1)
+x0_max      (4,)           [5, 0.5, 1.0, 0.5]; x0 ~ U[-x0_max, x0_max] 4.1
+W, V        (T, 4, B),     noise, time-major                          0.2, 5.3
+            (T, 1, B)
+=========== ============== ========================================== ========
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import control
+import numpy as np
+from numpy.typing import ArrayLike
+
+from youla_ref.blocks import (BaseController, LinearObserver, LinearPlant, LinearSS,
+                              QuadraticCost, from_statespace)
+from youla_ref.lqg import LQGDesign, lqg_design
+
+__all__ = [
+    "DT", "M_C", "L_POLE", "GRAVITY", "M_P_NOMINAL", "M_P_MIN", "M_P_MAX", "N_MASSES",
+    "B", "C", "Bw", "A_NOM", "SIGMA_W", "SIGMA_V", "SIGMA_W_DESIGN", "SIGMA_V_DESIGN",
+    "Q_COST", "R_COST", "X0_MAX", "nx", "nu", "nw", "ny",
+    "A_F", "B_F_YOULA", "C_F_YOULA", "D_F_YOULA",
+    "B_F_RESIDUAL", "C_F_RESIDUAL", "D_F_RESIDUAL", "NU_YOULA", "NU_RESIDUAL",
+    "HINF_Y_FILT", "HINF_DY_FILT", "HINF_Y_NOFILT", "HINF_DY_NOFILT", "GAMMA_MARGIN",
+    "GAMMA_YOULA", "GAMMA_YOULA_NOFILT", "GAMMA_RESIDUAL",
+    "WindowNoise", "TestSet",
+    "A_matrix", "masses", "base_lqg", "plant", "observer", "base_controller", "cost",
+    "w2_youla", "w2_residual", "w2_continuous", "w2_continuous_zoh", "base_loop",
+    "sample_episode_x0", "x0_deterministic", "sample_window_noise", "test_set",
+]
+
+# ---------------------------------------------------------------------------------
+# Constants (spec 4.1)
+# ---------------------------------------------------------------------------------
+
+DT = 0.02
+M_C = 1.0          # cart mass [kg]
+L_POLE = 10.0      # pole length [m]
+GRAVITY = 9.81
+M_P_NOMINAL = 0.2  # design mass of the base LQG [kg]
+M_P_MIN, M_P_MAX = 0.14, 0.35
+N_MASSES = 64
+nx, nu, nw, ny = 4, 1, 4, 1
+
+B = DT * np.array([[0.0], [1.0 / M_C], [0.0], [-1.0 / M_C]])  # (4, 1)
+C = np.array([[1.0, 0.0, 0.0, 0.0]])                           # (1, 4)
+Bw = np.eye(4)     # w is added to all four states directly
+
+# True per-step noise variances (the code's, spec 4.1 and 11 #10).
+SIGMA_W = 1e-3 * DT    # = 2e-5, each of the four states
+SIGMA_V = 1e-4 / DT    # = 5e-3
+# Design covariances of the (robust, de-tuned) base Kalman predictor (spec 4.2).
+SIGMA_W_DESIGN = np.diag([1.0, 1e3, 1.0, 1e3]) * DT
+SIGMA_V_DESIGN = 1e-3 / DT
+
+Q_COST = np.diag([1.0, 0.0, 1.0, 0.0])  # g = x_c^2 + theta^2 + u^2
+R_COST = np.array([[1.0]])
+
+X0_MAX = np.array([5.0, 0.5, 1.0, 0.5])
+
+# ---------------------------------------------------------------------------------
+# Hard-coded discrete W2 filters (spec 4.3): the authors' MATLAB ZOH (dt = 0.02) of
+# W2(s) = (s + 3)^4 / (nu (s + 50)^4), to 5 significant digits. Used in training.
+# ---------------------------------------------------------------------------------
+
+NU_YOULA = 5e-4
+NU_RESIDUAL = 1e-2
+
+A_F = np.array([[0.36788, 0.12589, -0.28194, -0.40305],
+                [0.0, 0.36788, 1.0, 0.0],
+                [0.0, 0.0, 0.36788, -0.48424],
+                [0.0, 0.0, 0.0, 0.36788]])
+B_F_YOULA = np.array([[32.445], [0.0], [38.981], [50.883]])
+C_F_YOULA = np.array([[-15.842, 7.7605, -17.38, -24.845]])
+D_F_YOULA = np.array([[2000.0]])
+B_F_RESIDUAL = np.array([[4.0556], [0.0], [4.8726], [6.3604]])
+C_F_RESIDUAL = np.array([[-6.3369, 3.1042, -6.9518, -9.9381]])
+D_F_RESIDUAL = np.array([[100.0]])
+
+# ---------------------------------------------------------------------------------
+# Gain bounds (spec 4.4, Table 2): the authors' hard-coded H-infinity norms of the
+# base-controlled loop, worst of m_p = 0.14 and 0.35, and gamma = 0.95 / norm.
+# ---------------------------------------------------------------------------------
+
+HINF_Y_FILT = 6.4858       # ||W2f G||, Residual filter, utilde -> y (worst at 0.35)
+HINF_DY_FILT = 0.56251     # ||W2 G_d||, Youla filter, utilde -> ytilde (0.35)
+HINF_Y_NOFILT = 5.3212     # ||G|| (0.14)
+HINF_DY_NOFILT = 0.0082191  # ||G_d|| (0.35)
+GAMMA_MARGIN = 0.95        # small-gain safety margin
+GAMMA_YOULA = GAMMA_MARGIN / HINF_DY_FILT          # 1.68886 (yr and lr)
+GAMMA_YOULA_NOFILT = GAMMA_MARGIN / HINF_DY_NOFILT  # 115.584 (nf)
+GAMMA_RESIDUAL = GAMMA_MARGIN / HINF_Y_FILT         # 0.146474 (fr)
+
+
+# ---------------------------------------------------------------------------------
+# Records
+# ---------------------------------------------------------------------------------
+
+class WindowNoise(NamedTuple):
+    """Noise for one training window (spec 5.3), time-major (spec 0.2).
+
+    Attributes
+    ----------
+    W : ndarray, shape (horizon, 4, batch)
+        Process noise, std sqrt(2e-5), added to all four states (Bw = I4).
+    V : ndarray, shape (horizon, 1, batch)
+        Measurement noise, std sqrt(5e-3).
+    """
+
+    W: np.ndarray
+    V: np.ndarray
+
+
+class TestSet(NamedTuple):
+    """The training-time test set (spec 5.4).
+
+    Attributes
+    ----------
+    m_p : ndarray, shape (batch,)
+        Pole mass of each batch column (the evenly spaced masses).
+    x0 : ndarray, shape (4, batch)
+    W : ndarray, shape (horizon, 4, batch)
+    V : ndarray, shape (horizon, 1, batch)
+    """
+
+    m_p: np.ndarray
+    x0: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+
+    __test__ = False  # not a pytest test class, despite the name
+
+
+# ---------------------------------------------------------------------------------
+# Plant (spec 4.1)
+# ---------------------------------------------------------------------------------
+
+def A_matrix(m_p: ArrayLike) -> np.ndarray:
+    """Forward-Euler A(m_p) = I4 + dt A_c(m_p) (spec 4.1).
+
+    A_c(m_p) = [[0, 1, 0, 0], [0, 0, -m_p g/m_c, 0], [0, 0, 0, 1],
+    [0, 0, (m_c + m_p) g/(m_c l), 0]].
+
+    Parameters
+    ----------
+    m_p : float or array_like, shape (*S,)
+        Pole mass(es) [kg].
+
+    Returns
+    -------
+    ndarray, shape (*S, 4, 4)
+    """
+    m_p = np.asarray(m_p, dtype=np.float64)
+    A = np.broadcast_to(np.eye(4), m_p.shape + (4, 4)).copy()
+    A[..., 0, 1] = DT
+    A[..., 1, 2] = -DT * m_p * GRAVITY / M_C
+    A[..., 2, 3] = DT
+    A[..., 3, 2] = DT * (M_C + m_p) * GRAVITY / (M_C * L_POLE)
+    return A
+
+
+A_NOM = A_matrix(M_P_NOMINAL)  # (4, 4)
+
+
+def masses(n: int = N_MASSES) -> np.ndarray:
+    """The n evenly spaced pole masses 0.14..0.35 inclusive (spec 4.1, 11 #9).
+
+    m_b = 0.14 + (b - 1) 0.21 / (n - 1). The same at every episode reset and in the
+    test set.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    return np.linspace(M_P_MIN, M_P_MAX, n)
+
+
+def plant(m_p: ArrayLike | None = None) -> LinearPlant:
+    """The true plant x+ = A(m_p) x + B u + w, y = C x + v (spec 4.1).
+
+    Parameters
+    ----------
+    m_p : float or array_like of shape (batch,), optional
+        One pole mass per batch column (default: :func:`masses`), giving a
+        ``per_sample=True`` plant with A of shape (batch, 4, 4). A scalar mass gives
+        one shared A (4, 4), which broadcasts to every column (mass sweep) and so
+        works for any batch size.
+
+    Returns
+    -------
+    LinearPlant
+        nx, nu, nw, ny = 4, 1, 4, 1.
+    """
+    m_p = masses() if m_p is None else np.asarray(m_p, dtype=np.float64)
+    if m_p.ndim not in (0, 1):
+        raise ValueError(f"m_p must be a scalar or a (batch,) vector, got shape {m_p.shape}")
+    return LinearPlant(A=A_matrix(m_p), B=B, Bw=Bw, C=C, per_sample=(m_p.ndim == 1))
+
+
+# ---------------------------------------------------------------------------------
+# Base controller (spec 4.2)
+# ---------------------------------------------------------------------------------
+
+def base_lqg() -> LQGDesign:
+    """The LTI base LQG, designed at the nominal mass and made robust (spec 4.2).
+
+    K: LQR for (A_nom, B, Q = diag(1, 0, 1, 0), R = 1). L: predictor gain for
+    (A_nom, C) with the design covariances Sigma_w = diag(1, 1e3, 1, 1e3) dt and
+    Sigma_v = 1e-3/dt (much larger than the true ones). Gives
+    K = [0.96871, 2.69439, -4.09679, -0.48442],
+    L = [0.94893, 13.97791, -16.97600, -21.53178]^T.
+
+    Returns
+    -------
+    LQGDesign
+        K (1, 4), L (4, 1).
+    """
+    return lqg_design(A_NOM, B, C, Q=Q_COST, R=R_COST,
+                      Sigma_w=SIGMA_W_DESIGN, Sigma_v=SIGMA_V_DESIGN)
+
+
+def observer(design: LQGDesign | None = None) -> LinearObserver:
+    """xhat+ = A_nom xhat + B u + L (y - C xhat), always the nominal model (spec 4.2).
+
+    Parameters
+    ----------
+    design : LQGDesign, optional
+        Default :func:`base_lqg`.
+    """
+    design = base_lqg() if design is None else design
+    return LinearObserver(A=A_NOM, B=B, C=C, L=design.L)
+
+
+def base_controller(design: LQGDesign | None = None) -> BaseController:
+    """u_b = -K xhat: Kx = -K (1, 4), Ky = 0 (1, 1) (spec 4.2, 5.2 step 5)."""
+    design = base_lqg() if design is None else design
+    return BaseController(Kx=-design.K, Ky=np.zeros((nu, ny)))
+
+
+def cost() -> QuadraticCost:
+    """g(x, u) = x^T diag(1, 0, 1, 0) x + u^2 (spec 4.1)."""
+    return QuadraticCost(Qc=Q_COST, Rc=R_COST)
+
+
+# ---------------------------------------------------------------------------------
+# W2 filters (spec 4.3)
+# ---------------------------------------------------------------------------------
+
+def w2_youla() -> LinearSS:
+    """Hard-coded Youla filter, nu = 5e-4, on ytilde (spec 4.3): 4 states, D = 2000."""
+    return LinearSS(A_F, B_F_YOULA, C_F_YOULA, D_F_YOULA)
+
+
+def w2_residual() -> LinearSS:
+    """Hard-coded Residual filter, nu = 1e-2, on y (spec 4.3): 4 states, D = 100.
+
+    Its transfer function is 1/20 of :func:`w2_youla` up to the 5-digit rounding of
+    the matrices.
+    """
+    return LinearSS(A_F, B_F_RESIDUAL, C_F_RESIDUAL, D_F_RESIDUAL)
+
+
+def w2_continuous(nu_scale: float) -> control.StateSpace:
+    """Continuous W2(s) = (s + 3)^4 / (nu (s + 50)^4) as a python-control system.
+
+    Built as a cascade of four first-order sections (s + 3)/(s + 50) =
+    1 - 47/(s + 50), realisation (a, b, c, d) = (-50, 1, -47, 1), joined with
+    ``control.series``, then scaled by 1/nu on the output. A cascade keeps the
+    4-fold pole well conditioned (a route through polynomial coefficients is not;
+    spec 4.3). (The authors build W2^-1 as a zpk model and invert it; same W2.)
+
+    Parameters
+    ----------
+    nu_scale : float
+        The paper's nu: 5e-4 (Youla) or 1e-2 (Residual).
+
+    Returns
+    -------
+    control.StateSpace
+        Continuous time, 4 states, SISO, D = 1/nu.
+    """
+    section = control.ss([[-50.0]], [[1.0]], [[-47.0]], [[1.0]])
+    cascade = control.series(section, section, section, section)
+    return control.ss(cascade.A, cascade.B, cascade.C / nu_scale, cascade.D / nu_scale)
+
+
+def w2_continuous_zoh(nu_scale: float, dt: float = DT) -> LinearSS:
+    """Zero-order-hold discretisation of :func:`w2_continuous` (spec 4.3).
+
+    Uses ``control.c2d(..., method='zoh')`` (SciPy's ``cont2discrete``: the matrix
+    exponential of [[A_W dt, B_W dt], [0, 0]]). This is an *independent*
+    realisation of the filter the authors hard-coded: the transfer behaviour agrees,
+    the matrix entries do not (a realisation is unique only up to a change of state
+    basis).
+
+    Parameters
+    ----------
+    nu_scale : float
+        5e-4 (Youla) or 1e-2 (Residual).
+    dt : float
+        Sample time, default 0.02.
+
+    Returns
+    -------
+    LinearSS
+        4 states, 1 input, 1 output.
+    """
+    return from_statespace(control.c2d(w2_continuous(nu_scale), dt, method="zoh"))
+
+
+# ---------------------------------------------------------------------------------
+# Base-controlled loop G_Delta (spec 4.4)
+# ---------------------------------------------------------------------------------
+
+def base_loop(m_p: float, design: LQGDesign | None = None) -> control.StateSpace:
+    """The base-controlled loop G_Delta from utilde to [y; ytilde] (spec 4.4).
+
+    State [x; xhat] (8), input utilde (1), noise-free::
+
+        A_g(m_p) = [[A(m_p), -B K], [L C, A_nom - B K - L C]],  B_g = [B; B]
+        C_g = [[C, 0],      ("G",   utilde -> y)
+               [C, -C]]     ("G_d", utilde -> ytilde)
+
+    Index the outputs with ``sys[0, 0]`` (G) and ``sys[1, 0]`` (G_d). At m_p = 0.2
+    G_d is identically zero.
+
+    Parameters
+    ----------
+    m_p : float
+        Pole mass of the true plant.
+    design : LQGDesign, optional
+        Default :func:`base_lqg`.
+
+    Returns
+    -------
+    control.StateSpace
+        Discrete (dt = 0.02), 8 states, 1 input, 2 outputs.
+    """
+    K, L = base_lqg() if design is None else design
+    A_g = np.block([[A_matrix(m_p), -B @ K],
+                    [L @ C, A_NOM - B @ K - L @ C]])            # (8, 8)
+    B_g = np.vstack([B, B])                                     # (8, 1)
+    C_g = np.block([[C, np.zeros_like(C)], [C, -C]])            # (2, 8)
+    return control.ss(A_g, B_g, C_g, np.zeros((2, 1)), DT)
+
+
+# ---------------------------------------------------------------------------------
+# Random draws (spec 0.2, 4.1, 5.3, 5.4)
+# ---------------------------------------------------------------------------------
+
+def sample_episode_x0(rng: np.random.Generator, batch: int = N_MASSES) -> np.ndarray:
+    """x0 ~ U[-x0_max, x0_max] per component, one uniform draw (4, batch) (spec 4.1, 5.3).
+
+    The scaled uniform -x0_max + 2 x0_max U maps U[0, 1) to [-x0_max, x0_max)
+    (spec 0.2). The masses are not random and consume no draws.
+
+    Returns
+    -------
+    x0 : ndarray, shape (4, batch)
+    """
+    x0_max = X0_MAX[:, None]                                    # (4, 1)
+    return -x0_max + 2.0 * x0_max * rng.random((nx, batch))
+
+
+def x0_deterministic(batch: int = N_MASSES) -> np.ndarray:
+    """The deterministic option x0 = x0_max in every column (spec 4.1, Fig 11); (4, batch)."""
+    return np.repeat(X0_MAX[:, None], batch, axis=1)
+
+
+def sample_window_noise(rng: np.random.Generator, batch: int, horizon: int) -> WindowNoise:
+    """w then v for one window, time-major (spec 5.3, 0.2).
+
+    W = sqrt(2e-5) * normal (horizon, 4, batch), then V = sqrt(5e-3) * normal
+    (horizon, 1, batch), in that order from the same (continuing) generator.
+
+    Returns
+    -------
+    WindowNoise
+        W (horizon, 4, batch), V (horizon, 1, batch).
+    """
+    W = np.sqrt(SIGMA_W) * rng.standard_normal((horizon, nw, batch))
+    V = np.sqrt(SIGMA_V) * rng.standard_normal((horizon, ny, batch))
+    return WindowNoise(W=W, V=V)
+
+
+def test_set(seed: int = 1, batch: int = N_MASSES, horizon: int = 1600) -> TestSet:
+    """The fixed training-time test set (spec 5.4).
+
+    One **fresh generator per array**, all seeded with ``seed`` (spec 0.2): x0 from
+    generator(seed) (uniform, scaled to +-x0_max), W from another generator(seed),
+    V from a third generator(seed). The masses are the ``batch`` evenly spaced
+    masses. Because every array starts its own stream, a shorter horizon is a
+    prefix of a longer one for both W and V.
+
+    Parameters
+    ----------
+    seed : int
+        Test seed, 1 in the paper.
+    batch : int
+        64 (one column per mass).
+    horizon : int
+        1600 (two episodes).
+
+    Returns
+    -------
+    TestSet
+        m_p (batch,), x0 (4, batch), W (horizon, 4, batch), V (horizon, 1, batch).
+    """
+    x0 = sample_episode_x0(np.random.default_rng(seed), batch)
+    W = np.sqrt(SIGMA_W) * np.random.default_rng(seed).standard_normal((horizon, nw, batch))
+    V = np.sqrt(SIGMA_V) * np.random.default_rng(seed).standard_normal((horizon, ny, batch))
+    return TestSet(m_p=masses(batch), x0=x0, W=W, V=V)
+
+
+test_set.__test__ = False  # not a pytest test function, despite the name
+
+
+# ---------------------------------------------------------------------------------
+# Closed-loop task and the paper's architectures (spec Secs. 5.1, 5.2, 7)
+# ---------------------------------------------------------------------------------
+
+ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl", "bb_lstm", "bb_mlp")
+
+
+def task(m_p: ArrayLike | None = None) -> "closed_loop.Task":
+    """Cart-pole loop with the true per-sample masses (default: the 64 evenly spaced
+    ones) and the nominal base LQG (spec Sec. 5.2)."""
+    from youla_ref import closed_loop   # local: closed_loop imports the block modules
+
+    return closed_loop.Task(plant(masses() if m_p is None else m_p), observer(),
+                            base_controller(), cost(), "cartpole", sample_episode_x0,
+                            sample_window_noise)
+
+
+def architecture(name: str, rng, ensemble: int | None = None, *, nx: int = 84,
+                 nv: int = 128, nx_linear: int = 138, nh: int = 154,
+                 widths: tuple[int, int] = (300, 300), delays: int = 10):
+    """(Policy, zero-output parameters) of one architecture of spec Sec. 5.1 / 7.
+
+    ``yr`` Youla-gammaREN (W2 on ytilde), ``lr`` linear Youla-gammaREN (nv = 0),
+    ``nf`` Youla-gammaREN without filter, ``fr`` Residual-gammaREN (W2f on y),
+    ``fl`` Residual-LSTM, ``bb_lstm`` / ``bb_mlp`` black-box (reconstruction, Sec. 7).
+    Sizes default to the paper's; smaller ones keep the structure (tests, quick runs).
+    """
+    from youla_ref import closed_loop, lstm, mlp, ren
+
+    def gamma_ren(n_x, n_v, gamma):
+        return ren.LipschitzREN.init(1, n_x, n_v, 1, gamma=gamma, rng=rng, activation="relu",
+                                     init="long_memory", zero_output=True, ensemble=ensemble)
+
+    if name == "yr":
+        return closed_loop.Policy("youla", W2=w2_youla()), gamma_ren(nx, nv, GAMMA_YOULA)
+    if name == "lr":
+        return closed_loop.Policy("youla", W2=w2_youla()), gamma_ren(nx_linear, 0, GAMMA_YOULA)
+    if name == "nf":
+        return closed_loop.Policy("youla"), gamma_ren(nx, nv, GAMMA_YOULA_NOFILT)
+    if name == "fr":
+        return closed_loop.Policy("residual", W2=w2_residual()), gamma_ren(nx, nv, GAMMA_RESIDUAL)
+    if name == "fl":
+        return closed_loop.Policy("residual"), lstm.init(1, nh, 1, rng, ensemble=ensemble)
+    if name == "bb_lstm":
+        return closed_loop.Policy("blackbox"), lstm.init(1, nh, 1, rng, ensemble=ensemble)
+    if name == "bb_mlp":
+        return (closed_loop.Policy("blackbox"),
+                mlp.init(1, widths, 1, rng, delays=delays, ensemble=ensemble))
+    raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {name!r}")

@@ -1,0 +1,291 @@
+"""Analytic policy gradient training (experiments.md Secs. 0.4-0.11), one loop for all.
+
+One epoch is one gradient update from one batched window (Sec. 0.4)::
+
+    if the epoch starts an episode:   x0 ~ task.sample_x0(rng_s); controller states = 0
+    W, V ~ task.sample_noise(rng_s, batch, window)          (fresh noise every window)
+    [test before the update at epochs k with k % test_every == 0, and once before training]
+    loss, grad, state_T = closed_loop.loss_and_grad(...)    (BPTT through the window)
+    grad <- ClipNorm(1) per array and per seed;  theta <- Adam(theta, grad, lr(k))
+    carry state_T into the next window (detached), unless the episode ended
+
+Seeds train together as an ensemble: every array of ``theta`` has a leading axis of
+length S, each seed has its own training generator (used first for its model
+initialisation by the caller, then for every draw here), and clipping is per seed, so
+an ensemble of S equals S separate runs.
+
+Training is deterministic for given generators and resumable: :class:`TrainState`
+holds everything (parameters, Adam moments, generator states, carried loop state,
+histories, checkpoints); :func:`save_state` / :func:`load_state` write it to ``.npz``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from . import closed_loop, models, optim, tree
+
+__all__ = ["TrainConfig", "TestSet", "TrainState", "TrainingError", "train", "test_cost",
+           "save_state", "load_state", "stack_draws"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (experiments.md Secs. 2.6, 3.6, 5.3).
+
+    epochs : number of updates; batch : batch size B; window : T_w steps per update;
+    episode : T_ep steps (a multiple of window; = window for no truncation);
+    learning_rate : eta_0, dropped x0.1 and x0.01 after the epochs at drop_fractions;
+    clip : per-array gradient-norm bound; test_every : test period in epochs;
+    checkpoints : epochs after whose update the parameters are stored;
+    last_window_bug : reproduce the authors' loss / T_ep in an episode's last window.
+    """
+
+    epochs: int
+    batch: int
+    window: int
+    episode: int
+    learning_rate: float
+    drop_fractions: tuple[float, ...] = (0.5, 0.75)
+    clip: float = 1.0
+    test_every: int = 1
+    checkpoints: tuple[int, ...] = ()
+    last_window_bug: bool = False
+    progress_seconds: float = 5.0
+
+    def __post_init__(self):
+        for name in ("epochs", "batch", "window", "episode", "test_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.episode % self.window:
+            raise ValueError(f"episode ({self.episode}) must be a multiple of window ({self.window})")
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if any(not (1 <= k <= self.epochs) for k in self.checkpoints):
+            raise ValueError(f"checkpoints must lie in 1..{self.epochs}, got {self.checkpoints}")
+
+    @property
+    def windows_per_episode(self) -> int:
+        return self.episode // self.window
+
+
+@dataclass(frozen=True)
+class TestSet:
+    """A fixed test set: x0 (nx, B), W (T, nw, B), V (T, ny, B), shared by all seeds."""
+
+    x0: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+
+
+@dataclass
+class TrainState:
+    """Everything needed to continue a run exactly (see :func:`save_state`)."""
+
+    theta: Any
+    adam: optim.AdamState
+    rng_states: list
+    loop_state: Any            # closed_loop.LoopState or None (episode start)
+    epoch: int                 # epochs completed
+    train_loss: list = field(default_factory=list)     # per epoch: (S,) losses
+    test_epochs: list = field(default_factory=list)    # epochs at which tests ran (0 = before training)
+    test_cost: list = field(default_factory=list)      # per test: (S,) costs
+    checkpoints: dict = field(default_factory=dict)    # epoch -> theta
+
+
+class TrainingError(RuntimeError):
+    """Non-finite loss or gradient. ``state`` is the last good TrainState (nothing lost)."""
+
+    def __init__(self, message: str, state: TrainState):
+        super().__init__(message)
+        self.state = state
+
+
+def _n_seeds(theta: Any) -> int | None:
+    """Ensemble size S of a parameter tree (None for a single model)."""
+    return models.ensemble_size(theta)
+
+
+def stack_draws(draws: Sequence[np.ndarray], ensemble: int | None, axis: int) -> np.ndarray:
+    """Per-seed draws -> one array with the ensemble axis inserted at ``axis``."""
+    if ensemble is None:
+        return draws[0]
+    return np.stack(draws, axis=axis)
+
+
+def test_cost(task, policy, theta, test: TestSet, ensemble: int | None) -> np.ndarray:
+    """Time-averaged batch-mean test cost per seed (experiments.md Sec. 0.11): (S,) or ()."""
+    m, _ = models.prepare(theta)
+    lead = () if ensemble is None else (ensemble,)
+    x0 = np.broadcast_to(test.x0, lead + test.x0.shape)
+    W = np.broadcast_to(test.W[:, None] if lead else test.W, (test.W.shape[0],) + lead + test.W.shape[1:])
+    V = np.broadcast_to(test.V[:, None] if lead else test.V, (test.V.shape[0],) + lead + test.V.shape[1:])
+    state0 = closed_loop.initial_state(task, policy, m, x0)
+    traj = closed_loop.simulate(task, policy, m, state0, W, V, prepared=True)
+    return traj.g.mean(axis=(0, -1))
+
+
+def _format_seconds(s: float) -> str:
+    s = max(0.0, s)
+    return f"{s / 60:.1f} min" if s >= 120 else f"{s:.0f} s"
+
+
+def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
+          rngs: Sequence[np.random.Generator] | np.random.Generator, config: TrainConfig,
+          test: TestSet | None = None, *, state: TrainState | None = None,
+          until: int | None = None, progress: Callable[[str], None] | None = print,
+          label: str = "") -> TrainState:
+    """Train ``theta0`` (optionally an ensemble of S models) and return the final state.
+
+    Parameters
+    ----------
+    rngs : one Generator per seed (a single Generator for a non-ensemble model)
+    test : fixed test set, evaluated every ``config.test_every`` epochs
+    state : resume from this TrainState (``theta0`` and ``rngs`` are then ignored)
+    until : stop after this epoch (default ``config.epochs``), e.g. to test resuming
+    progress : callable for progress lines (None = silent), at most every few seconds
+
+    Raises
+    ------
+    TrainingError : non-finite loss or gradient, naming the epoch and seed; its
+        ``state`` attribute is the last good state.
+    """
+    if state is None:
+        S = _n_seeds(theta0)
+        rng_list = [rngs] if isinstance(rngs, np.random.Generator) else list(rngs)
+        if len(rng_list) != (1 if S is None else S):
+            raise ValueError(f"need {1 if S is None else S} generator(s), got {len(rng_list)}")
+        state = TrainState(theta=tree.copy(theta0), adam=optim.adam_init(theta0),
+                           rng_states=[r.bit_generator.state for r in rng_list],
+                           loop_state=None, epoch=0)
+    S = _n_seeds(state.theta)
+    lead_axes = 0 if S is None else 1
+    rng_list = []
+    for st in state.rng_states:
+        g = np.random.Generator(np.random.PCG64())
+        g.bit_generator.state = st
+        rng_list.append(g)
+    schedule = optim.step_schedule(config.learning_rate, config.epochs, config.drop_fractions)
+    last_epoch = config.epochs if until is None else min(until, config.epochs)
+    t_start = time.perf_counter()
+    t_last = t_start - config.progress_seconds   # print the first line at once
+    start_epoch = state.epoch
+    if test is not None and state.epoch == 0 and not state.test_epochs:
+        state.test_epochs.append(0)
+        state.test_cost.append(test_cost(task, policy, state.theta, test, S))
+    for k in range(state.epoch + 1, last_epoch + 1):
+        window_index = (k - 1) % config.windows_per_episode      # 0 = episode start
+        loop_state = state.loop_state
+        if window_index == 0:
+            x0 = stack_draws([task.sample_x0(r, config.batch) for r in rng_list], S, axis=0)
+            m0, _ = models.prepare(state.theta)
+            loop_state = closed_loop.initial_state(task, policy, m0, x0)
+        draws = [task.sample_noise(r, config.batch, config.window) for r in rng_list]
+        W = stack_draws([d[0] for d in draws], S, axis=1)
+        V = stack_draws([d[1] for d in draws], S, axis=1)
+        if test is not None and k % config.test_every == 0:
+            state.test_epochs.append(k)
+            state.test_cost.append(test_cost(task, policy, state.theta, test, S))
+        last_window = window_index == config.windows_per_episode - 1
+        divisor = config.episode if (config.last_window_bug and last_window) else None
+        loss, grad, state_T = closed_loop.loss_and_grad(task, policy, state.theta, loop_state,
+                                                        W, V, loss_divisor=divisor)
+        bad = _first_bad_seed(loss, grad, S)
+        if bad is not None:
+            raise TrainingError(f"{label}non-finite loss or gradient at epoch {k}, "
+                                f"seed index {bad}", state)
+        try:
+            grad = optim.clip_per_array(grad, config.clip, ensemble_axes=lead_axes)
+        except FloatingPointError as err:
+            raise TrainingError(f"{label}epoch {k}: {err}", state) from None
+        theta, adam = optim.adam_update(state.theta, grad, state.adam, schedule(k))
+        state = dataclasses.replace(
+            state, theta=theta, adam=adam, epoch=k,
+            loop_state=None if last_window else state_T,
+            rng_states=[r.bit_generator.state for r in rng_list],
+            train_loss=state.train_loss + [np.array(loss)])
+        if k in config.checkpoints:
+            state.checkpoints[k] = tree.copy(theta)
+        now = time.perf_counter()
+        if progress is not None and (now - t_last >= config.progress_seconds or k == last_epoch):
+            t_last = now
+            done = k - start_epoch
+            eta = (now - t_start) / done * (last_epoch - k)
+            last_test = np.mean(state.test_cost[-1]) if state.test_cost else float("nan")
+            progress(f"{label}epoch {k}/{config.epochs}  train loss {np.mean(loss):.4g}  "
+                     f"last test {last_test:.4g}  elapsed {_format_seconds(now - t_start)}  "
+                     f"ETA {_format_seconds(eta)}")
+    return state
+
+
+def _first_bad_seed(loss: np.ndarray, grad: Any, S: int | None) -> int | None:
+    """Index of the first seed with a non-finite loss or gradient (0 without ensemble)."""
+    loss = np.asarray(loss)
+    ok = np.isfinite(loss) if S is not None else np.array([np.isfinite(loss)])
+    for _, a in tree.leaves(grad):
+        fin = np.isfinite(a)
+        ok = ok & (fin.reshape(fin.shape[0], -1).all(axis=1) if S is not None else fin.all())
+    bad = np.flatnonzero(~np.atleast_1d(ok))
+    return int(bad[0]) if bad.size else None
+
+
+# ---------------------------------------------------------------------------------
+# Saving and resuming
+# ---------------------------------------------------------------------------------
+
+def save_state(path: str | Path, state: TrainState, config: TrainConfig | None = None,
+               extra: dict | None = None) -> Path:
+    """Write a TrainState to ``path`` (.npz). Parameter trees are stored flat; load with
+    the same parameter template."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "theta": tree.flatten(state.theta),
+        "adam_m": tree.flatten(state.adam.m), "adam_v": tree.flatten(state.adam.v),
+        "adam_tau": np.array(state.adam.tau),
+        "epoch": np.array(state.epoch),
+        "rng_states": np.array(json.dumps(state.rng_states, default=int)),
+        "train_loss": np.array(state.train_loss, dtype=np.float64),
+        "test_epochs": np.array(state.test_epochs, dtype=np.int64),
+        "test_cost": np.array(state.test_cost, dtype=np.float64),
+        "checkpoint_epochs": np.array(sorted(state.checkpoints), dtype=np.int64),
+        "config": np.array(json.dumps(dataclasses.asdict(config) if config else {})),
+    }
+    for k in sorted(state.checkpoints):
+        arrays[f"checkpoint_{k}"] = tree.flatten(state.checkpoints[k])
+    if state.loop_state is not None:
+        for f in dataclasses.fields(state.loop_state):
+            arrays[f"loop_{f.name}"] = getattr(state.loop_state, f.name)
+    for key, value in (extra or {}).items():
+        arrays[f"extra_{key}"] = np.asarray(value)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)   # atomic: an interrupted save never leaves a broken file
+    return path
+
+
+def load_state(path: str | Path, theta_template: Any) -> TrainState:
+    """Read a TrainState written by :func:`save_state`."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        theta = tree.unflatten(theta_template, z["theta"])
+        adam = optim.AdamState(m=tree.unflatten(theta_template, z["adam_m"]),
+                               v=tree.unflatten(theta_template, z["adam_v"]),
+                               tau=int(z["adam_tau"]))
+        loop = None
+        if "loop_x" in z:
+            loop = closed_loop.LoopState(**{f.name: np.array(z[f"loop_{f.name}"])
+                                            for f in dataclasses.fields(closed_loop.LoopState)})
+        checkpoints = {int(k): tree.unflatten(theta_template, z[f"checkpoint_{k}"])
+                       for k in z["checkpoint_epochs"]}
+        return TrainState(theta=theta, adam=adam,
+                          rng_states=json.loads(str(z["rng_states"])), loop_state=loop,
+                          epoch=int(z["epoch"]), train_loss=list(z["train_loss"]),
+                          test_epochs=[int(e) for e in z["test_epochs"]],
+                          test_cost=list(z["test_cost"]), checkpoints=checkpoints)
