@@ -68,6 +68,7 @@ class TrainConfig:
             raise ValueError(f"episode ({self.episode}) must be a multiple of window ({self.window})")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        optim.step_schedule(self.learning_rate, self.epochs, self.drop_fractions)  # validates
         if any(not (1 <= k <= self.epochs) for k in self.checkpoints):
             raise ValueError(f"checkpoints must lie in 1..{self.epochs}, got {self.checkpoints}")
 

@@ -1,0 +1,157 @@
+"""The training loop (issue 3, Sec. 5): determinism, resuming, ensembles = separate
+runs, non-finite stops, the last-window flag, progress, and a quick Doyle run."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from youla_ref import closed_loop as cl
+from youla_ref import models, train, tree
+from youla_ref.systems import cartpole, doyle
+
+CFG = train.TrainConfig(epochs=6, batch=4, window=10, episode=30, learning_rate=1e-2,
+                        drop_fractions=(0.5, 0.75), test_every=2, checkpoints=(2, 5),
+                        progress_seconds=0.0)
+
+
+def _doyle_test_set(batch=6, horizon=40):
+    rng = np.random.default_rng(24)
+    x0 = doyle.sample_episode_x0(rng, batch)
+    W, V = doyle.sample_window_noise(rng, batch, horizon)
+    return train.TestSet(x0, W, V)
+
+
+def _run(S=None, seeds=(0,), cfg=CFG, **kw):
+    rngs = [np.random.default_rng(s) for s in seeds]
+    theta = doyle.policy_model(rngs if S else rngs[0], ensemble=S)
+    return train.train(doyle.task(), cl.Policy("youla"), theta, rngs if S else rngs[0], cfg,
+                       _doyle_test_set(), progress=None, **kw)
+
+
+def _assert_same_state(a: train.TrainState, b: train.TrainState, rtol=0.0):
+    fa, fb = tree.flatten(a.theta), tree.flatten(b.theta)
+    np.testing.assert_allclose(fa, fb, rtol=rtol, atol=0)
+    np.testing.assert_allclose(np.array(a.train_loss), np.array(b.train_loss), rtol=rtol)
+    np.testing.assert_allclose(np.array(a.test_cost), np.array(b.test_cost), rtol=rtol)
+    assert a.test_epochs == b.test_epochs
+    assert sorted(a.checkpoints) == sorted(b.checkpoints)
+
+
+def test_deterministic_for_given_seeds():
+    _assert_same_state(_run(), _run())
+
+
+def test_histories_and_checkpoints_follow_the_config():
+    st = _run()
+    assert st.epoch == 6 and len(st.train_loss) == 6
+    assert st.test_epochs == [0, 2, 4, 6]          # once before training, then every 2
+    assert sorted(st.checkpoints) == [2, 5]
+    assert st.adam.tau == 6
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    full = _run()
+    rngs = np.random.default_rng(0)
+    theta = doyle.policy_model(rngs)
+    half = train.train(doyle.task(), cl.Policy("youla"), theta, rngs, CFG, _doyle_test_set(),
+                       until=4, progress=None)
+    assert half.epoch == 4 and half.loop_state is not None   # mid-episode: state carried
+    path = train.save_state(tmp_path / "run.npz", half, CFG)
+    resumed = train.load_state(path, theta)
+    rest = train.train(doyle.task(), cl.Policy("youla"), None, None, CFG, _doyle_test_set(),
+                       state=resumed, progress=None)
+    _assert_same_state(rest, full)
+    for k in (2, 5):
+        np.testing.assert_array_equal(tree.flatten(rest.checkpoints[k]),
+                                      tree.flatten(full.checkpoints[k]))
+
+
+def test_ensemble_equals_separate_runs():
+    ens = _run(S=2, seeds=(3, 4))
+    for s, seed in enumerate((3, 4)):
+        single = _run(seeds=(seed,))
+        np.testing.assert_allclose(tree.flatten(tree.tree_map(lambda a: a[s], ens.theta)),
+                                   tree.flatten(single.theta), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.array(ens.train_loss)[:, s], np.array(single.train_loss),
+                                   rtol=1e-10)
+        np.testing.assert_allclose(np.array(ens.test_cost)[:, s], np.array(single.test_cost),
+                                   rtol=1e-10)
+
+
+def test_last_window_bug_flag_divides_by_the_episode():
+    """experiments.md Sec. 0.10: with the flag, the episode's last window (epoch 3 here)
+    is divided by T_ep = 30 instead of T_w = 10; earlier epochs are identical."""
+    fixed = _run()
+    bug = _run(cfg=train.TrainConfig(**{**CFG.__dict__, "last_window_bug": True}))
+    np.testing.assert_array_equal(bug.train_loss[:2], fixed.train_loss[:2])
+    np.testing.assert_allclose(bug.train_loss[2], fixed.train_loss[2] * 10 / 30, rtol=1e-12)
+
+
+def test_non_finite_loss_stops_with_epoch_and_seed():
+    task = doyle.task()
+
+    def exploding_noise(rng, batch, horizon, _calls=[0]):
+        _calls[0] += 1
+        W, V = doyle.sample_window_noise(rng, batch, horizon)
+        return (W * 1e200 if _calls[0] >= 3 else W), V     # overflows from epoch 3 on
+
+    task = cl.Task(task.plant, task.observer, task.base, task.cost, "exploding",
+                   task.sample_x0, exploding_noise)
+    rng = np.random.default_rng(0)
+    theta = doyle.policy_model(rng)
+    with pytest.raises(train.TrainingError, match=r"epoch 3, seed index 0") as info:
+        with np.errstate(over="ignore", invalid="ignore"):
+            train.train(task, cl.Policy("youla"), theta, rng, CFG, None, progress=None)
+    assert info.value.state.epoch == 2                    # the last good state is kept
+    assert np.all(np.isfinite(tree.flatten(info.value.state.theta)))
+
+
+def test_progress_lines():
+    lines = []
+    rng = np.random.default_rng(0)
+    train.train(doyle.task(), cl.Policy("youla"), doyle.policy_model(rng), rng, CFG,
+                _doyle_test_set(), progress=lines.append)
+    assert lines and all("epoch" in s and "ETA" in s and "last test" in s for s in lines)
+    assert lines[-1].startswith("epoch 6/6")
+
+
+def test_bad_config_raises():
+    with pytest.raises(ValueError, match="multiple of window"):
+        train.TrainConfig(epochs=5, batch=2, window=7, episode=20, learning_rate=1e-3)
+    with pytest.raises(ValueError, match="learning_rate"):
+        train.TrainConfig(epochs=5, batch=2, window=5, episode=20, learning_rate=-1.0)
+    with pytest.raises(ValueError, match="drop"):
+        train.TrainConfig(epochs=3, batch=2, window=5, episode=20, learning_rate=1e-3)
+    with pytest.raises(ValueError, match="checkpoints"):
+        train.TrainConfig(epochs=5, batch=2, window=5, episode=20, learning_rate=1e-3,
+                          checkpoints=(9,))
+
+
+def test_cartpole_lstm_ensemble_trains():
+    """A black-box/residual model goes through the same loop (one short ensemble run)."""
+    S = 2
+    rngs = [np.random.default_rng(s) for s in range(S)]
+    task = cartpole.task(cartpole.masses(4))
+    policy, theta = cartpole.architecture("fl", rngs, ensemble=S, nh=5)
+    cfg = train.TrainConfig(epochs=4, batch=4, window=10, episode=20, learning_rate=1e-2,
+                            test_every=4)
+    rt = np.random.default_rng(1)
+    test = train.TestSet(cartpole.sample_episode_x0(rt, 4),
+                         *cartpole.sample_window_noise(rt, 4, 20))
+    st = train.train(task, policy, theta, rngs, cfg, test, progress=None)
+    assert np.array(st.test_cost).shape == (2, S)
+    assert np.all(np.isfinite(np.array(st.train_loss)))
+
+
+def test_quick_doyle_training_beats_the_base_controller():
+    """A few hundred epochs at a small batch lower the Youla-REN test cost clearly below
+    the base LQG's, on a fixed test set (the base cost is the zero-output rollout)."""
+    rng = np.random.default_rng(0)
+    theta = doyle.policy_model(rng)
+    cfg = train.TrainConfig(epochs=200, batch=10, window=100, episode=1000,
+                            learning_rate=1e-2, drop_fractions=(0.25, 0.75), test_every=200)
+    test = _doyle_test_set(batch=20, horizon=1000)
+    st = train.train(doyle.task(), cl.Policy("youla"), theta, rng, cfg, test, progress=None)
+    base = train.test_cost(doyle.task(), cl.Policy("youla"), models.zero_output(theta), test, None)
+    assert st.test_cost[0] == pytest.approx(base, rel=1e-12)   # zero output = base at start
+    assert st.test_cost[-1] < 0.9 * base, (st.test_cost[-1], base)
