@@ -34,7 +34,7 @@ def _kink_signs(task, policy, theta, state0, W, V):
     _, _, cache = cl.rollout(task, policy, m, state0, W, V)
     signs = []
     for c in cache.steps:
-        if isinstance(c.model, ren.StepCache) and m.activation == "relu":
+        if isinstance(c.model, ren.StepCache) and c.model.e.activation == "relu":
             signs.append(np.sign(c.model.eq.v).ravel())
         if isinstance(c.model, mlp.StepCache):
             signs += [np.sign(c.model.a1).ravel(), np.sign(c.model.a2).ravel()]

@@ -34,6 +34,7 @@ per-sample plant matrices (B, nx, nx) (one per batch column, for the cart-pole m
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -118,8 +119,10 @@ class LinearSS:
         return s_bar, e_bar
 
 
+@functools.lru_cache(maxsize=None)
 def identity_filter(m: int = 1) -> LinearSS:
-    """The "no filter" block: 0 states, r = e."""
+    """The "no filter" block: 0 states, r = e (memoised: it is immutable, and the closed
+    loop asks for it at every step)."""
     return LinearSS(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.eye(m))
 
 

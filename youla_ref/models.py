@@ -83,7 +83,8 @@ def prepare(theta: Any):
 
 @prepare.register
 def _(theta: ren.DirectREN):
-    return ren.direct_to_explicit(theta)
+    e, cache = ren.direct_to_explicit(theta)
+    return ren.prepare(e), cache              # neuron-loop slices built once per window
 
 
 @prepare.register
@@ -129,6 +130,11 @@ def _(m: ren.ExplicitREN):
 
 
 @sizes.register
+def _(m: ren.PreparedREN):
+    return sizes(m.e)
+
+
+@sizes.register
 def _(m: StaticMap):
     return m.n_in, 0, m.n_out
 
@@ -152,6 +158,11 @@ def step(m: Any, q: np.ndarray, r: np.ndarray):
 @step.register
 def _(m: ren.ExplicitREN, q, r):
     return ren.step(m, q, r)
+
+
+@step.register
+def _(m: ren.PreparedREN, q, r):
+    return ren.step(m.e, q, r, m.plan)
 
 
 @step.register
@@ -204,11 +215,16 @@ def params_vjp(m: Any, caches: Sequence, auxes: Sequence, q_next_bars: Sequence,
 
 @params_vjp.register
 def _(m: ren.ExplicitREN, caches, auxes, q_next_bars, out_bars):
-    fold = lambda arrays: ren.fold_time(np.stack(arrays))   # noqa: E731 (time -> columns)
+    fold = ren.stack_time                                      # time -> columns
     return ren.step_vjp_params(
         fold(q_next_bars), fold(out_bars), fold(auxes),
         fold([c.x for c in caches]), fold([c.u for c in caches]),
         fold([c.eq.w for c in caches]), m.activation)
+
+
+@params_vjp.register
+def _(m: ren.PreparedREN, caches, auxes, q_next_bars, out_bars):
+    return params_vjp(m.e, caches, auxes, q_next_bars, out_bars)
 
 
 @params_vjp.register

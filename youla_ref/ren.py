@@ -52,7 +52,8 @@ __all__ = [
     "RENConfig", "DirectREN", "ContractingREN", "LipschitzREN", "GeneralREN",
     "ExplicitREN", "direct_to_explicit", "direct_to_explicit_vjp",
     "equilibrium", "equilibrium_vjp", "step", "step_vjp", "step_vjp_signals",
-    "step_vjp_params", "fold_time", "rollout", "rollout_vjp",
+    "step_vjp_params", "fold_time", "stack_time", "substitution",
+    "Substitution", "PreparedREN", "prepare", "rollout", "rollout_vjp",
     "certificate", "contraction_lmi", "iqc_lmi", "lmi_max_eig", "supply", "set_zero_output",
     "ACTIVATIONS", "EPS",
 ]
@@ -708,11 +709,34 @@ def direct_to_explicit_vjp(e_bar: ExplicitREN, cache: ExplicitCache) -> DirectRE
 # Equilibrium layer (spec Sec. 2)
 # ---------------------------------------------------------------------------------
 
+class Substitution(NamedTuple):
+    """Row slices of D = D11 + I and Dt = D11^T + I used by the neuron loops.
+
+    They depend only on D11, so a rollout builds them once (:func:`substitution`) and
+    every step reuses them; slicing 2 x nv rows per step is measurable at nv = 128.
+    """
+
+    D_rows: list         # D[..., i:i+1, :i+1] (2-D: D[i, :i+1])
+    Dt_rows: list        # Dt[..., i:i+1, i:]  (2-D: Dt[i, i:])
+
+
+def substitution(D11: np.ndarray) -> Substitution:
+    """The :class:`Substitution` of a strictly lower-triangular D11 (..., nv, nv)."""
+    nv = D11.shape[-1]
+    D = _unit_diagonal(D11)      # row i is read only up to column i
+    Dt = _unit_diagonal(T(D11))  # row i = column i of D11, read from column i on
+    if D11.ndim == 2:
+        return Substitution([D[i, :i + 1] for i in range(nv)], [Dt[i, i:] for i in range(nv)])
+    return Substitution([D[..., i:i + 1, :i + 1] for i in range(nv)],
+                        [Dt[..., i:i + 1, i:] for i in range(nv)])
+
+
 class EquilibriumCache(NamedTuple):
     D11: np.ndarray
     v: np.ndarray        # pre-activations (nv, batch)
     w: np.ndarray        # activations (nv, batch)
     activation: str
+    plan: Substitution
 
 
 def _sigma_out(activation: str):
@@ -749,7 +773,8 @@ def _unit_diagonal(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
+def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh",
+                plan: Substitution | None = None):
     """Solve w = sigma(D11 w + b) exactly by forward substitution over neurons.
 
     D11 is strictly lower triangular, so neuron i only reads neurons j < i:
@@ -767,6 +792,7 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
     ----------
     D11 : (..., nv, nv), only the strict lower triangle is read.
     b : (..., nv, batch)
+    plan : optional ``substitution(D11)``, precomputed once per rollout.
 
     Returns
     -------
@@ -776,14 +802,15 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
     nv = b.shape[-2]
     lead = np.broadcast_shapes(D11.shape[:-2], b.shape[:-2])
     sigma, second = _sigma_out(activation)
-    D = _unit_diagonal(D11)      # row i is read only up to column i
+    plan = substitution(D11) if plan is None else plan
+    D_rows = plan.D_rows
     w = np.array(np.broadcast_to(b, lead + b.shape[-2:]), dtype=np.float64, copy=True)
     v = np.empty_like(w)
     if not lead:
         # rows are contiguous: w[i] is a cheap view
         v_rows, w_rows = list(v), list(w)
         for i in range(nv):
-            np.dot(D[i, :i + 1], w[:i + 1], out=v_rows[i])
+            np.dot(D_rows[i], w[:i + 1], out=v_rows[i])
             if second is None:
                 sigma(v_rows[i], out=w_rows[i])
             else:
@@ -791,12 +818,12 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh"):
     else:
         for i in range(nv):
             vi = v[..., i:i + 1, :]
-            np.matmul(D[..., i:i + 1, :i + 1], w[..., :i + 1, :], out=vi)
+            np.matmul(D_rows[i], w[..., :i + 1, :], out=vi)
             if second is None:
                 sigma(vi, out=w[..., i:i + 1, :])
             else:
                 sigma(vi, second, out=w[..., i:i + 1, :])
-    return w, EquilibriumCache(D11, v, w, activation)
+    return w, EquilibriumCache(D11, v, w, activation, plan)
 
 
 def equilibrium_vjp(w_bar: np.ndarray, cache: EquilibriumCache):
@@ -827,17 +854,17 @@ def _equilibrium_vjp_signal(w_bar: np.ndarray, cache: EquilibriumCache) -> np.nd
     D11, v, w = cache.D11, cache.v, cache.w
     nv = v.shape[-2]
     J = _sigma_prime(cache.activation, v, w)                           # (nv, batch)
-    Dt = _unit_diagonal(T(D11))  # row i = column i of D11, read from column i on
+    Dt_rows = cache.plan.Dt_rows
     g = np.array(np.broadcast_to(w_bar, v.shape), dtype=np.float64, copy=True)
     acc = np.empty(v.shape[:-2] + (1, v.shape[-1]))
     if v.ndim == 2 and D11.ndim == 2:
         g_rows, J_rows, acc1 = list(g), list(J), acc[0]
         for i in range(nv - 1, -1, -1):
-            np.dot(Dt[i, i:], g[i:], out=acc1)
+            np.dot(Dt_rows[i], g[i:], out=acc1)
             np.multiply(acc1, J_rows[i], out=g_rows[i])
     else:
         for i in range(nv - 1, -1, -1):
-            np.matmul(Dt[..., i:i + 1, i:], g[..., i:, :], out=acc)
+            np.matmul(Dt_rows[i], g[..., i:, :], out=acc)
             np.multiply(acc, J[..., i:i + 1, :], out=g[..., i:i + 1, :])
     return g
 
@@ -861,8 +888,10 @@ def _check_signal(name: str, a: np.ndarray, n: int, lead: tuple[int, ...], batch
         raise ValueError(f"{name} must have shape {want}, got {got}")
 
 
-def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray):
+def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray, plan: Substitution | None = None):
     """One REN step (spec Sec. 1.1): b, then w, then x_next, then y.
+
+    ``plan`` (``substitution(e.D11)``) may be passed to reuse it across steps.
 
     Parameters
     ----------
@@ -881,7 +910,7 @@ def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray):
     _check_signal("x", x, nx, lead, None)
     _check_signal("u", u, nu, lead, x.shape[-1])
     b = e.C1 @ x + e.D12 @ u + e.bv                                     # (nv, batch)
-    w, eq = equilibrium(e.D11, b, e.activation)                        # (nv, batch)
+    w, eq = equilibrium(e.D11, b, e.activation, plan)                  # (nv, batch)
     x_next = e.A @ x + e.B1 @ w + e.B2 @ u + e.bx                      # (nx, batch)
     y = e.C2 @ x + e.D21 @ w + e.D22 @ u + e.by                        # (ny, batch)
     return x_next, y, StepCache(e, x, u, eq)
@@ -958,6 +987,15 @@ def step_vjp(x_next_bar: np.ndarray | None, y_bar: np.ndarray | None, cache: Ste
     return e_bar, x_bar, u_bar
 
 
+def stack_time(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """T arrays (*lead, n, batch) -> (*lead, n, T * batch), time folded into the columns.
+
+    Stacking on axis -2 puts time next to the batch, so the reshape is free (one copy).
+    """
+    stacked = np.stack(arrays, axis=-2)                                # (*lead, n, T, batch)
+    return stacked.reshape(stacked.shape[:-2] + (stacked.shape[-2] * stacked.shape[-1],))
+
+
 def fold_time(A: np.ndarray) -> np.ndarray:
     """(T, *lead, n, batch) -> (*lead, n, T * batch): time folded into the columns."""
     moved = np.moveaxis(A, 0, -2)                                      # (*lead, n, T, batch)
@@ -967,6 +1005,18 @@ def fold_time(A: np.ndarray) -> np.ndarray:
 class RolloutCache(NamedTuple):
     e: ExplicitREN
     steps: list
+
+
+class PreparedREN(NamedTuple):
+    """An explicit REN with its neuron-loop slices built once (what closed loops step)."""
+
+    e: ExplicitREN
+    plan: Substitution
+
+
+def prepare(e: ExplicitREN) -> PreparedREN:
+    """Bundle ``e`` with ``substitution(e.D11)`` for repeated stepping."""
+    return PreparedREN(e, substitution(e.D11))
 
 
 def rollout(e: ExplicitREN, x0: np.ndarray, U: np.ndarray):
@@ -992,8 +1042,9 @@ def rollout(e: ExplicitREN, x0: np.ndarray, U: np.ndarray):
     Y = np.empty((horizon,) + x0.shape[:-2] + (ny, x0.shape[-1]))
     X[0] = x0
     steps = []
+    plan = substitution(e.D11)                                         # once per rollout
     for t in range(horizon):
-        X[t + 1], Y[t], c = step(e, X[t], U[t])
+        X[t + 1], Y[t], c = step(e, X[t], U[t], plan)
         steps.append(c)
     return X, Y, RolloutCache(e, steps)
 
@@ -1032,11 +1083,9 @@ def rollout_vjp(X_bar: np.ndarray | None, Y_bar: np.ndarray | None, cache: Rollo
         Lam[t], U_bar[t], B_bar[t] = step_vjp_signals(Lam[t + 1], Y_bar[t], steps[t])
         if X_bar is not None:
             Lam[t] += X_bar[t]
-    Xs = np.stack([s.x for s in steps])
-    Us = np.stack([s.u for s in steps])
-    Ws = np.stack([s.eq.w for s in steps])
     e_bar = step_vjp_params(fold_time(Lam[1:]), fold_time(Y_bar), fold_time(B_bar),
-                            fold_time(Xs), fold_time(Us), fold_time(Ws), e.activation)
+                            stack_time([s.x for s in steps]), stack_time([s.u for s in steps]),
+                            stack_time([s.eq.w for s in steps]), e.activation)
     return e_bar, Lam[0], U_bar
 
 

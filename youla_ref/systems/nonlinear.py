@@ -83,6 +83,14 @@ def _observer_gain() -> np.ndarray:
 # Vector fields f and f_o
 # ---------------------------------------------------------------------------------
 
+def _rows(*rows: np.ndarray) -> np.ndarray:
+    """Stack (*lead, B) rows into (*lead, len(rows), B) (cheaper than np.stack per step)."""
+    out = np.empty(rows[0].shape[:-1] + (len(rows), rows[0].shape[-1]))
+    for k, row in enumerate(rows):
+        out[..., k, :] = row
+    return out
+
+
 class FieldCache(NamedTuple):
     x1: np.ndarray  # (*lead, B), first state component
     x3: np.ndarray  # (*lead, B), third state component
@@ -104,9 +112,9 @@ def f(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, FieldCache]:
     """
     x1, x2, x3 = x[..., 0, :], x[..., 1, :], x[..., 2, :]   # (*lead, B) each
     u1 = u[..., 0, :]
-    xdot = np.stack([-x1 + x3,
-                     x1 ** 2 - x2 - 2.0 * x1 * x3 + x3,
-                     -x2 + u1], axis=-2)                     # (*lead, 3, B)
+    xdot = _rows(-x1 + x3,
+                 x1 ** 2 - x2 - 2.0 * x1 * x3 + x3,
+                 -x2 + u1)                                   # (*lead, 3, B)
     return xdot, FieldCache(x1, x3)
 
 
@@ -129,9 +137,9 @@ def f_vjp(xdot_bar: np.ndarray, cache: FieldCache) -> tuple[np.ndarray, np.ndarr
     """
     x1, x3 = cache
     a1, a2, a3 = xdot_bar[..., 0, :], xdot_bar[..., 1, :], xdot_bar[..., 2, :]
-    x_bar = np.stack([-a1 + (2.0 * x1 - 2.0 * x3) * a2,      # column 1 of df/dx
-                      -a2 - a3,                              # column 2
-                      a1 + (1.0 - 2.0 * x1) * a2], axis=-2)  # column 3
+    x_bar = _rows(-a1 + (2.0 * x1 - 2.0 * x3) * a2,          # column 1 of df/dx
+                  -a2 - a3,                                  # column 2
+                  a1 + (1.0 - 2.0 * x1) * a2)                # column 3
     u_bar = a3[..., None, :]                                 # df/du = e3
     return x_bar, u_bar
 
