@@ -46,7 +46,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from . import blocks, models, tree
+from . import blocks, fused, models, tree
 from .blocks import T
 
 __all__ = ["Task", "Policy", "LoopState", "initial_state", "step", "step_vjp",
@@ -294,7 +294,7 @@ def _state_like(cache: RolloutCache) -> LoopState:
 
 
 def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
-                  V: np.ndarray, loss_divisor: int | None = None):
+                  V: np.ndarray, loss_divisor: int | None = None, path: str = "auto"):
     """Window loss J = (1/T) sum_t mean_B g_t and its gradient in the *direct* parameters.
 
     Parameters
@@ -304,6 +304,9 @@ def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: 
     W, V : (T, *lead, nw, B), (T, *lead, ny, B) noise, given explicitly
     loss_divisor : divide the summed cost by this instead of T. Only to reproduce the
         authors' last-window bug (experiments.md Sec. 0.10: T_ep instead of T_w).
+    path : "auto" uses :mod:`youla_ref.fused` (the loop as one linear system plus the
+        REN's neurons, same numbers to rounding) when it applies, else "generic", the
+        block-by-block step below.
 
     Returns
     -------
@@ -311,6 +314,8 @@ def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: 
         the sum of the ensemble's losses, i.e. each model's own gradient),
         state_T : LoopState to carry into the next window
     """
+    if _use_fused(task, policy, theta, path):
+        return fused.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     m, prep_cache = models.prepare(theta)                 # once per window
     G, state_T, cache = rollout(task, policy, m, state0, W, V)
     horizon, batch = G.shape[0], G.shape[-1]
@@ -333,13 +338,25 @@ class Trajectory(NamedTuple):
     state_T: LoopState
 
 
+def _use_fused(task: Task, policy: Policy, theta: Any, path: str) -> bool:
+    if path not in ("auto", "generic", "fused"):
+        raise ValueError(f"path must be 'auto', 'generic' or 'fused', got {path!r}")
+    ok = fused.supports(task, policy, theta)
+    if path == "fused" and not ok:
+        raise ValueError("the fused path needs a shared-matrix LinearPlant, a LinearObserver, "
+                         "a QuadraticCost and REN parameters")
+    return ok and path != "generic"
+
+
 def simulate(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
-             V: np.ndarray, prepared: bool = False) -> Trajectory:
+             V: np.ndarray, prepared: bool = False, path: str = "auto") -> Trajectory:
     """Forward-only rollout for plots and long tests: no caches are kept.
 
     ``theta`` are trainable parameters (prepared here) or, with ``prepared=True``, an
-    evaluable model.
+    evaluable model. ``path`` as in :func:`loss_and_grad`.
     """
+    if not prepared and _use_fused(task, policy, theta, path):
+        return fused.simulate(task, policy, theta, state0, W, V)
     m = theta if prepared else models.prepare(theta)[0]
     horizon = _check_noise(task, state0, W, V)
     lead, B = state0.x.shape[:-2], state0.x.shape[-1]

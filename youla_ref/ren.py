@@ -800,11 +800,14 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh",
     cache : EquilibriumCache (holds the pre-activations v for the VJP)
     """
     nv = b.shape[-2]
-    lead = np.broadcast_shapes(D11.shape[:-2], b.shape[:-2])
     sigma, second = _sigma_out(activation)
     plan = substitution(D11) if plan is None else plan
     D_rows = plan.D_rows
-    w = np.array(np.broadcast_to(b, lead + b.shape[-2:]), dtype=np.float64, copy=True)
+    if b.shape[:-2] == D11.shape[:-2] and b.dtype == np.float64:
+        lead, w = b.shape[:-2], b.copy()          # the common case, without broadcasting
+    else:
+        lead = np.broadcast_shapes(D11.shape[:-2], b.shape[:-2])
+        w = np.array(np.broadcast_to(b, lead + b.shape[-2:]), dtype=np.float64, copy=True)
     v = np.empty_like(w)
     if not lead:
         # rows are contiguous: w[i] is a cheap view
@@ -855,7 +858,10 @@ def _equilibrium_vjp_signal(w_bar: np.ndarray, cache: EquilibriumCache) -> np.nd
     nv = v.shape[-2]
     J = _sigma_prime(cache.activation, v, w)                           # (nv, batch)
     Dt_rows = cache.plan.Dt_rows
-    g = np.array(np.broadcast_to(w_bar, v.shape), dtype=np.float64, copy=True)
+    if w_bar.shape == v.shape and w_bar.dtype == np.float64:
+        g = w_bar.copy()
+    else:
+        g = np.array(np.broadcast_to(w_bar, v.shape), dtype=np.float64, copy=True)
     acc = np.empty(v.shape[:-2] + (1, v.shape[-1]))
     if v.ndim == 2 and D11.ndim == 2:
         g_rows, J_rows, acc1 = list(g), list(J), acc[0]

@@ -1,0 +1,78 @@
+"""The fused LTI fast path equals the generic block-by-block closed loop (to rounding)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from youla_ref import closed_loop as cl
+from youla_ref import fused, models, tree
+from youla_ref.systems import cartpole, doyle, nonlinear
+
+
+def _both(task, policy, theta, x0, W, V):
+    m, _ = models.prepare(theta)
+    s0 = cl.initial_state(task, policy, m, x0)
+    assert fused.supports(task, policy, theta)
+    generic = cl.loss_and_grad(task, policy, theta, s0, W, V, path="generic")
+    fast = cl.loss_and_grad(task, policy, theta, s0, W, V, path="fused")
+    return generic, fast, s0
+
+
+def _assert_equal(generic, fast):
+    (l1, g1, s1), (l2, g2, s2) = generic, fast
+    np.testing.assert_allclose(l2, l1, rtol=1e-12)
+    for (name, a), (_, b) in zip(tree.leaves(g1), tree.leaves(g2)):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * max(1.0, np.max(np.abs(a), initial=0)),
+                                   err_msg=name)
+    for f in ("x", "xhat", "s2", "q", "s1"):
+        np.testing.assert_allclose(getattr(s2, f), getattr(s1, f), rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("architecture", ["youla", "residual", "blackbox"])
+def test_doyle_fused_equals_generic(architecture):
+    rng = np.random.default_rng(0)
+    theta = tree.tree_map(lambda a: a + 0.3 * rng.standard_normal(a.shape), doyle.policy_model(rng))
+    x0 = doyle.sample_episode_x0(rng, 5)
+    W, V = doyle.sample_window_noise(rng, 5, 40)
+    generic, fast, _ = _both(doyle.task(), cl.Policy(architecture), theta, x0, W, V)
+    _assert_equal(generic, fast)
+
+
+@pytest.mark.parametrize("name", ["yr", "lr", "nf", "fr"])
+def test_cartpole_single_mass_fused_equals_generic(name):
+    rng = np.random.default_rng(1)
+    policy, theta = cartpole.architecture(name, rng, nx=4, nv=6, nx_linear=5)
+    theta = tree.tree_map(lambda a: a + 0.3 * rng.standard_normal(a.shape), theta)
+    x0 = cartpole.sample_episode_x0(rng, 5)
+    W, V = cartpole.sample_window_noise(rng, 5, 40)
+    generic, fast, _ = _both(cartpole.task(0.2), policy, theta, x0, W, V)
+    _assert_equal(generic, fast)
+
+
+def test_ensemble_fused_equals_generic_and_simulate_matches():
+    S = 3
+    rng = np.random.default_rng(2)
+    theta = doyle.policy_model([np.random.default_rng(s) for s in range(S)], ensemble=S)
+    theta = tree.tree_map(lambda a: a + 0.3 * rng.standard_normal(a.shape), theta)
+    x0 = rng.standard_normal((S, 2, 4))
+    W, V = rng.standard_normal((30, S, 1, 4)), rng.standard_normal((30, S, 1, 4))
+    generic, fast, s0 = _both(doyle.task(), cl.Policy("youla"), theta, x0, W, V)
+    _assert_equal(generic, fast)
+    a = cl.simulate(doyle.task(), cl.Policy("youla"), theta, s0, W, V, path="generic")
+    b = cl.simulate(doyle.task(), cl.Policy("youla"), theta, s0, W, V, path="fused")
+    for f in ("x", "xhat", "u", "y", "g"):
+        np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=1e-11, atol=1e-11)
+
+
+def test_fused_is_refused_where_it_does_not_apply():
+    rng = np.random.default_rng(3)
+    theta = nonlinear.policy_model(rng)
+    assert not fused.supports(nonlinear.task(), cl.Policy("youla"), theta)
+    assert not fused.supports(cartpole.task(), *cartpole.architecture("yr", rng, nx=3, nv=2))
+    m, _ = models.prepare(theta)
+    s0 = cl.initial_state(nonlinear.task(), cl.Policy("youla"), m, np.zeros((3, 2)))
+    W, V = np.zeros((3, 3, 2)), np.zeros((3, 2, 2))
+    with pytest.raises(ValueError, match="fused path needs"):
+        cl.loss_and_grad(nonlinear.task(), cl.Policy("youla"), theta, s0, W, V, path="fused")
+    with pytest.raises(ValueError, match="path must be"):
+        cl.loss_and_grad(nonlinear.task(), cl.Policy("youla"), theta, s0, W, V, path="fast")

@@ -1,0 +1,250 @@
+"""Fast path for LTI closed loops with a REN: the loop as one linear system + neurons.
+
+When the plant, observer, base controller and filters are linear (Doyle's example,
+the cart-pole at a single mass) and the learned model is a REN, the closed loop of
+:mod:`youla_ref.closed_loop` is itself a linear system in feedback with the REN's
+equilibrium layer. With the loop state z = [x; xhat; s2; q; s1] and the noise
+nu = [w; v], every signal is affine in (z, w_n, nu) (w_n = the REN's neurons)::
+
+    b_t     = Cb z_t + Db nu_t + bv                 (neuron input)
+    w_t     = sigma(D11 w_t + b_t)                  (equilibrium layer)
+    z_{t+1} = Ez z_t + Gz w_t + Fz nu_t + cz
+    u_t     = Eu z_t + Gu w_t + Fu nu_t + cu,   x_t = Px z_t,   g_t = x'Qx + u'Ru
+
+The composite matrices are built once per window from the explicit REN and the task
+(:func:`compose`), the noise terms ``Db nu + bv`` etc. for the whole window in one
+product each, so a step is three small products and the neuron loop. The adjoint is
+the transposed recursion, lambda_t = Ez' lambda_{t+1} + Cb' b_bar_t + (cost terms),
+and the REN's parameter cotangents come from the REN-level signals and cotangents
+(q, r, w; q_next_bar, out_bar, b_bar) through :func:`ren.step_vjp_params`, exactly
+as in the generic path. Results equal the generic path to rounding
+(tests/test_fused.py); :func:`closed_loop.loss_and_grad` uses this path whenever
+:func:`supports` says it applies.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from . import blocks, models, ren
+
+__all__ = ["supports", "compose", "Composite", "loss_and_grad", "simulate"]
+
+
+def supports(task: Any, policy: Any, theta: Any) -> bool:
+    """True for a shared-matrix LinearPlant, a LinearObserver (unless black-box), a
+    QuadraticCost, linear filters and REN parameters."""
+    return (isinstance(theta, ren.DirectREN)
+            and isinstance(task.plant, blocks.LinearPlant) and not task.plant.per_sample
+            and isinstance(task.cost, blocks.QuadraticCost)
+            and (policy.architecture == "blackbox"
+                 or isinstance(task.observer, blocks.LinearObserver)))
+
+
+class Composite(NamedTuple):
+    """Composite matrices (see module docstring) and the index ranges of z's parts."""
+
+    Cb: np.ndarray
+    Db: np.ndarray
+    bv: np.ndarray
+    Ez: np.ndarray
+    Gz: np.ndarray
+    Fz: np.ndarray
+    cz: np.ndarray
+    Eu: np.ndarray
+    Gu: np.ndarray
+    Fu: np.ndarray
+    cu: np.ndarray
+    Er: np.ndarray      # REN input r = Er z + Fr nu
+    Fr: np.ndarray
+    out_u: np.ndarray   # d u / d out   (nu, n_out): D1f
+    out_z: np.ndarray   # d z+ / d out through s1: B1f, placed on the s1 rows
+    parts: dict         # name -> slice of z
+
+
+def _blocks_row(items, widths, lead, rows):
+    """Concatenate column blocks (None = zeros) of height ``rows``, broadcasting lead."""
+    cols = []
+    for M, w in zip(items, widths):
+        if M is None:
+            cols.append(np.zeros(lead + (rows, w)))
+        else:
+            cols.append(np.broadcast_to(M, lead + (rows, w)))
+    return np.concatenate(cols, axis=-1)
+
+
+def compose(task: Any, policy: Any, e: ren.ExplicitREN) -> Composite:
+    """Build the composite matrices of the closed loop (see module docstring)."""
+    from .closed_loop import _filter    # the same filter resolution as the generic path
+
+    arch = policy.architecture
+    P, c = task.plant, task.cost
+    nx, nu, nw, ny = P.sizes
+    n_in, nq, n_out = models.sizes(e)
+    W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, n_out)
+    n2, n1 = W2.sizes[0], W1.sizes[0]
+    no = 0 if arch == "blackbox" else task.observer.nx
+    lead = e.A.shape[:-2]
+    widths = (nx, no, n2, nq, n1)
+    offsets = np.cumsum((0,) + widths)
+    parts = {k: slice(offsets[i], offsets[i + 1])
+             for i, k in enumerate(("x", "xhat", "s2", "q", "s1"))}
+    nz, nn = int(offsets[-1]), nw + ny
+    Z = lambda r: np.zeros(lead + (r, nz))          # noqa: E731
+    N0 = lambda r: np.zeros(lead + (r, nn))         # noqa: E731
+    # y = C x + v
+    Ey = _blocks_row([P.C, None, None, None, None], widths, lead, ny)
+    Fy = np.broadcast_to(np.concatenate([np.zeros((ny, nw)), np.eye(ny)], axis=1), lead + (ny, nn))
+    # filter input: ytilde = y - C_o xhat (youla) or y
+    if arch == "youla":
+        Ee = Ey - _blocks_row([None, task.observer.C, None, None, None], widths, lead, ny)
+    else:
+        Ee = Ey
+    Fe = Fy
+    # r = C2f s2 + D2f e_in
+    Er = W2.D @ Ee + _blocks_row([None, None, W2.C, None, None], widths, lead, W2.C.shape[0])
+    Fr = W2.D @ Fe
+    # b = C1 q + D12 r + bv
+    Cb = _blocks_row([None, None, None, e.C1, None], widths, lead, e.C1.shape[-2]) + e.D12 @ Er
+    Db = e.D12 @ Fr
+    # out = C2 q + D21 w + D22 r + by
+    Eo = _blocks_row([None, None, None, e.C2, None], widths, lead, n_out) + e.D22 @ Er
+    Go, Fo, co = e.D21, e.D22 @ Fr, e.by
+    # utilde = C1f s1 + D1f out
+    Eut = _blocks_row([None, None, None, None, W1.C], widths, lead, W1.C.shape[0]) + W1.D @ Eo
+    Gut, Fut, cut = W1.D @ Go, W1.D @ Fo, W1.D @ co
+    # u = Kx xhat + Ky y + utilde (black-box: u = utilde)
+    if arch == "blackbox":
+        Eu, Fu = Eut, Fut
+    else:
+        B = task.base
+        Eu = _blocks_row([None, B.Kx, None, None, None], widths, lead, nu) + B.Ky @ Ey + Eut
+        Fu = B.Ky @ Fy + Fut
+    Gu, cu = Gut, cut
+    # next state, block row by block row
+    rows_E, rows_G, rows_F, rows_c = [], [], [], []
+    Fw = np.broadcast_to(np.concatenate([P.Bw, np.zeros((nx, ny))], axis=1), lead + (nx, nn))
+    rows_E.append(_blocks_row([P.A, None, None, None, None], widths, lead, nx) + P.B @ Eu)
+    rows_G.append(P.B @ Gu)
+    rows_F.append(P.B @ Fu + Fw)
+    rows_c.append(P.B @ cu)
+    if no:
+        O = task.observer
+        rows_E.append(_blocks_row([None, O.A - O.L @ O.C, None, None, None], widths, lead, no)
+                      + O.B @ Eu + O.L @ Ey)
+        rows_G.append(O.B @ Gu)
+        rows_F.append(O.B @ Fu + O.L @ Fy)
+        rows_c.append(O.B @ cu)
+    rows_E.append(_blocks_row([None, None, W2.A, None, None], widths, lead, n2) + W2.B @ Ee)
+    rows_G.append(np.zeros(lead + (n2, e.D11.shape[-1])))
+    rows_F.append(W2.B @ Fe)
+    rows_c.append(np.zeros(lead + (n2, 1)))
+    rows_E.append(_blocks_row([None, None, None, e.A, None], widths, lead, nq) + e.B2 @ Er)
+    rows_G.append(np.broadcast_to(e.B1, lead + e.B1.shape[-2:]))
+    rows_F.append(e.B2 @ Fr)
+    rows_c.append(np.broadcast_to(e.bx, lead + e.bx.shape[-2:]))
+    rows_E.append(_blocks_row([None, None, None, None, W1.A], widths, lead, n1) + W1.B @ Eo)
+    rows_G.append(W1.B @ Go)
+    rows_F.append(W1.B @ Fo)
+    rows_c.append(W1.B @ co)
+    cat = lambda rows: np.concatenate([np.broadcast_to(r, lead + r.shape[-2:]) for r in rows],  # noqa: E731
+                                      axis=-2)
+    out_z = np.zeros(lead + (nz, n_out))
+    out_z[..., parts["s1"], :] = W1.B
+    return Composite(Cb=Cb, Db=Db, bv=e.bv, Ez=cat(rows_E), Gz=cat(rows_G), Fz=cat(rows_F),
+                     cz=cat(rows_c), Eu=Eu, Gu=np.broadcast_to(Gu, lead + Gu.shape[-2:]),
+                     Fu=np.broadcast_to(Fu, lead + (nu, nn)), cu=np.broadcast_to(cu, lead + (nu, 1)),
+                     Er=Er, Fr=np.broadcast_to(Fr, lead + Fr.shape[-2:]),
+                     out_u=np.broadcast_to(W1.D, lead + W1.D.shape), out_z=out_z, parts=parts)
+
+
+def _pack(state) -> np.ndarray:
+    return np.concatenate([state.x, state.xhat, state.s2, state.q, state.s1], axis=-2)
+
+
+def _unpack(z: np.ndarray, parts: dict, state_type):
+    return state_type(**{k: np.array(z[..., s, :]) for k, s in parts.items()})
+
+
+def _forward(task, policy, prepared: ren.PreparedREN, state0, W, V):
+    """The fused forward pass: Z (T+1, *lead, nz, B), neurons, caches, X, U, G."""
+    e = prepared.e
+    K = compose(task, policy, e)
+    nu_all = np.concatenate([W, V], axis=-2)                           # (T, *lead, nn, B)
+    Nb = K.Db @ nu_all + K.bv                                          # whole window at once
+    Nz = K.Fz @ nu_all + K.cz
+    horizon = W.shape[0]
+    Z = np.empty((horizon + 1,) + state0.x.shape[:-2] + (K.Ez.shape[-1], state0.x.shape[-1]))
+    Z[0] = _pack(state0)
+    eqs = []
+    for t in range(horizon):
+        w, c = ren.equilibrium(e.D11, K.Cb @ Z[t] + Nb[t], e.activation, prepared.plan)
+        Z[t + 1] = K.Ez @ Z[t] + K.Gz @ w + Nz[t]
+        eqs.append(c)
+    Wn = np.stack([c.w for c in eqs]) if eqs else np.zeros((0,))
+    U = K.Eu @ Z[:-1] + K.Gu @ Wn + K.Fu @ nu_all + K.cu              # (T, *lead, nu, B)
+    X = Z[:, ..., K.parts["x"], :]
+    Qc, Rc = task.cost.Qc, task.cost.Rc
+    G = np.sum(X[:-1] * (Qc @ X[:-1]), axis=-2) + np.sum(U * (Rc @ U), axis=-2)
+    return K, Z, Wn, eqs, U, G, nu_all
+
+
+def loss_and_grad(task, policy, theta: ren.DirectREN, state0, W, V, loss_divisor=None):
+    """Same contract as :func:`closed_loop.loss_and_grad`, through the fused loop."""
+    from .closed_loop import LoopState, _check_noise
+
+    _check_noise(task, state0, W, V)
+    m, prep_cache = models.prepare(theta)
+    e = m.e
+    K, Z, Wn, eqs, U, G, nu_all = _forward(task, policy, m, state0, W, V)
+    horizon, batch = G.shape[0], G.shape[-1]
+    divisor = horizon if loss_divisor is None else loss_divisor
+    loss = G.sum(axis=0).mean(axis=-1) / divisor
+    gbar = 1.0 / (divisor * batch)
+    Qc, Rc = task.cost.Qc, task.cost.Rc
+    xs = K.parts["x"]
+    # cost cotangents for the whole window: g = x'Qx + u'Ru
+    U_bar = gbar * ((Rc + Rc.T) @ U)                                   # (T, *lead, nu, B)
+    X_bar = gbar * ((Qc + Qc.T) @ Z[:-1, ..., xs, :])
+    Zd_bar = blocks.T(K.Eu) @ U_bar                                    # direct z terms
+    Zd_bar[..., xs, :] += X_bar
+    Wd_bar = blocks.T(K.Gu) @ U_bar                                    # direct neuron terms
+    EzT, GzT, CbT = blocks.T(K.Ez), blocks.T(K.Gz), blocks.T(K.Cb)
+    Lam = np.empty_like(Z)                                             # lambda_0 .. lambda_T
+    Lam[horizon] = 0.0                                                 # detached at window end
+    B_bar = np.empty((horizon,) + eqs[0].v.shape)
+    for t in reversed(range(horizon)):
+        w_bar = GzT @ Lam[t + 1] + Wd_bar[t]
+        B_bar[t] = ren._equilibrium_vjp_signal(w_bar, eqs[t])
+        Lam[t] = EzT @ Lam[t + 1] + CbT @ B_bar[t] + Zd_bar[t]
+    # REN-level signals and cotangents, then one product per REN parameter
+    qs = K.parts["q"]
+    R_in = K.Er @ Z[:-1] + K.Fr @ nu_all                               # REN input r_t
+    u_total_bar = U_bar + _u_bar_from_next(task, policy, K, Lam[1:])
+    Out_bar = blocks.T(K.out_u) @ u_total_bar + blocks.T(K.out_z) @ Lam[1:]
+    e_bar = ren.step_vjp_params(ren.fold_time(Lam[1:, ..., qs, :]), ren.fold_time(Out_bar),
+                                ren.fold_time(B_bar), ren.fold_time(Z[:-1, ..., qs, :]),
+                                ren.fold_time(R_in), ren.fold_time(Wn), e.activation)
+    theta_bar = ren.direct_to_explicit_vjp(e_bar, prep_cache)
+    return loss, theta_bar, _unpack(Z[horizon], K.parts, LoopState)
+
+
+def _u_bar_from_next(task, policy, K: Composite, Lam_next: np.ndarray) -> np.ndarray:
+    """Cotangent of u_t through x_{t+1} and xhat_{t+1} (u enters B u and B_o u)."""
+    u_bar = blocks.T(task.plant.B) @ Lam_next[..., K.parts["x"], :]
+    if policy.architecture != "blackbox":
+        u_bar = u_bar + blocks.T(task.observer.B) @ Lam_next[..., K.parts["xhat"], :]
+    return u_bar
+
+
+def simulate(task, policy, theta: ren.DirectREN, state0, W, V):
+    """Forward-only fused rollout: (X, Xhat, U, Y, G, state_T) as a closed_loop.Trajectory."""
+    from .closed_loop import LoopState, Trajectory, _check_noise
+
+    _check_noise(task, state0, W, V)
+    m = theta if isinstance(theta, ren.PreparedREN) else models.prepare(theta)[0]
+    K, Z, Wn, eqs, U, G, nu_all = _forward(task, policy, m, state0, W, V)
+    Y = task.plant.C @ Z[:-1, ..., K.parts["x"], :] + V
+    return Trajectory(Z[:, ..., K.parts["x"], :], Z[:, ..., K.parts["xhat"], :], U, Y, G,
+                      _unpack(Z[-1], K.parts, LoopState))
