@@ -26,6 +26,13 @@ it reports the median time of
   gradient;
 * **forward** = ``models.prepare`` + ``closed_loop.rollout`` (with its caches);
 * **backward** = window - forward, and the ratio backward / forward;
+
+where the library has a fast path for the loop (``youla_ref.fused``, taken by
+``loss_and_grad`` and ``simulate`` by default where it applies: Doyle's LTI loop; the
+cart-pole's 64 per-sample plants and the nonlinear plant are not), both paths are
+timed: the fused window is the one judged and projected (training uses it), with
+``simulate`` (the fused forward, without caches) as its forward; the generic window
+(``path="generic"``) with prepare + rollout as its forward;
 * **test** (ensemble only, workloads with a test) = ``closed_loop.simulate`` (forward,
   no caches) with the test batch, over min(T, test horizon) steps, scaled linearly to
   the test horizon (the cost per step of ``simulate`` does not depend on the horizon).
@@ -107,6 +114,8 @@ the shape checks of ``rollout``. So::
     forward flops = T (REN step + loop forward) + prepare
     window flops  = forward flops + T (REN step_vjp + loop vjp) + prepare_vjp + loss
 
+(the generic path's count; the fused path composes the linear parts of the loop into one
+system and does somewhat different arithmetic, so its GF/s is an equivalent rate),
 and GFLOP/s = flops / median time, compared with the dgemm rate (``bench_ren``'s
 n x n float64 matmul, n = 1024, same run and BLAS threads). The closed loop is a chain
 of small dependent products plus a Python loop over neurons, so expect a small
@@ -177,7 +186,7 @@ class Workload:
 
 WORKLOADS = {
     "nonlinear": Workload("nonlinear", batch=32, ensemble=10, epochs=2500, seeds=10,
-                          proxy="Youla-REN", test_every=1, test_batch=64, test_horizon=200),
+                          test_every=1, test_batch=64, test_horizon=200),
     "doyle": Workload("doyle", batch=50, ensemble=10, epochs=4000, seeds=10, runs=2,
                       proxy="Youla-REN window used for both architectures (Youla, Residual)"),
     "cartpole": Workload("cartpole", batch=64, ensemble=6, epochs=1600, seeds=6, runs=5,
@@ -282,7 +291,7 @@ def window_flops(task: cl.Task, policy: cl.Policy, config: Any, batch: int,
     forward = horizon * (ren_forward + loop_forward) + prep
     backward = horizon * (ren_vjp + loop_vjp) + prep_vjp + horizon * batch + batch
     return dict(forward=forward, backward=backward, window=forward + backward,
-                ren_share=horizon * (ren_forward + ren_vjp) / (forward + backward))
+                ren=horizon * (ren_forward + ren_vjp))
 
 
 # ---------------------------------------------------------------------------------
@@ -325,8 +334,8 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
     x0, W, V = draw(w, rngs, ensemble, w.batch, horizon)
     m, _ = models.prepare(theta)
     state0 = cl.initial_state(task, policy, m, x0)
-    flops = window_flops(task, policy, theta.config, w.batch, horizon)
-    flops = {k: models_n * v if k != "ren_share" else v for k, v in flops.items()}
+    flops = {k: models_n * v for k, v in
+             window_flops(task, policy, theta.config, w.batch, horizon).items()}
     timed = paths(task, policy, theta)
 
     def rollout() -> None:
@@ -444,7 +453,7 @@ def format_report(res: dict[str, Any]) -> str:
            f"closed-loop windows of T = {T} steps; medians over {res['repeats']} samples "
            f"after a warm-up; seed {res['seed']}; flop count in the module docstring", "",
            "Times in ms. window = loss_and_grad (prepare + rollout + BPTT + prepare_vjp); "
-           "forward = prepare + rollout; backward = window - forward"]
+           "forward = prepare + rollout (generic path); backward = window - forward"]
     head = (f"{'workload':<10} {'seeds':>5} {'path':>7} | {'forward':>8} {'window':>8} "
             f"{'backward':>8} {'bwd/fwd':>7} | {'fwd/seed':>8} {'win/seed':>8} | "
             f"{'MFLOP':>8} {'GF/s fwd':>8} {'GF/s win':>8} {'%gemm':>6}")
@@ -465,7 +474,7 @@ def format_report(res: dict[str, Any]) -> str:
                    "default (targets and projections use it); its forward is timed with "
                    "simulate (the fused forward, no caches), the generic row's with prepare + "
                    "rollout; MFLOP is the generic count for both")
-    shares = ", ".join(f"{n} {100 * r['single']['flops']['ren_share']:.0f}%"
+    shares = ", ".join(f"{n} {100 * r['single']['flops']['ren'] / r['single']['flops']['window']:.0f}%"
                        for n, r in res["results"].items())
     out.append(f"REN step + step_vjp share of the window flops: {shares}")
     out += ["", "Targets (issue):"]

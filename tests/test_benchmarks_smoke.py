@@ -1,4 +1,5 @@
-"""Smoke test of benchmarks/bench_ren.py: it runs end to end and its numbers make sense.
+"""Smoke tests of benchmarks/bench_ren.py and bench_rollout.py: they run end to end and
+their numbers make sense.
 
 No timing thresholds (the machine may be shared); only that every time, flop count
 and rate is a positive finite number, that the flop bookkeeping is consistent, and
@@ -12,14 +13,14 @@ import math
 import sys
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_ren.py"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def _load_bench():
-    """Import bench_ren.py from its path (benchmarks/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("bench_ren", BENCH)
+def _load_bench(name: str = "bench_ren"):
+    """Import benchmarks/<name>.py from its path (benchmarks/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_ren"] = module   # dataclasses look their module up here
+    sys.modules[name] = module   # dataclasses look their module up here
     spec.loader.exec_module(module)
     return module
 
@@ -54,5 +55,43 @@ def test_bench_ren_quick_tiny(tmp_path):
     assert r["window"]["flops"] == horizon * r["step_and_vjp"]["flops"]
     assert r["ensemble_window"]["flops"] == w["ensemble"] * r["window"]["flops"]
     assert r["ensemble_window"]["models"] == w["ensemble"] == 2
+
+    assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+
+
+def test_bench_rollout_quick_doyle(tmp_path):
+    bench = _load_bench("bench_rollout")
+    out = tmp_path / "rollout.json"
+    horizon = 3
+    res = bench.main(["--quick", "--workloads", "doyle", "--horizon", str(horizon),
+                      "--gemm-size", "64", "--repeats", "1", "--json", str(out)])
+    r = res["results"]["doyle"]
+    single, ens = r["single"], r["ensemble"]
+    timings = [t for s in (single, ens) for t in s["paths"].values()]
+    assert single["path"] in single["paths"] and ens["models"] == 10
+    for t in timings:   # backward is a difference of medians: its sign is not asserted
+        for key in ("window", "forward", "gflops_window", "gflops_forward", "fraction_of_dgemm"):
+            assert math.isfinite(t[key]) and t[key] > 0, f"{key} = {t[key]}"
+        assert t["backward"] == t["window"] - t["forward"]
+        assert math.isclose(t["backward_over_forward"], t["backward"] / t["forward"])
+
+    # flop bookkeeping: forward + backward, S models per ensemble, REN part inside
+    f1, fS = single["flops"], ens["flops"]
+    assert f1["window"] == f1["forward"] + f1["backward"]
+    assert all(fS[k] == 10 * f1[k] for k in f1)
+    assert 0 < f1["ren"] < f1["window"]
+
+    # projection: Doyle has no test rollouts; 2 runs x 4000 windows scaled to T = 200
+    p = r["projection"]
+    assert p["tests"] == 0 and p["test_seconds"] == 0.0
+    assert math.isclose(p["train_seconds"], 2 * 4000 * ens["window"] * 200 / horizon)
+    assert p["total_seconds"] == p["train_seconds"] + p["test_seconds"]
+
+    # off T = 200 the time targets are not judged; the ratio targets always are
+    verdicts = {t["target"]: t["verdict"] for t in res["targets"]}
+    assert len(verdicts) == 2 + 2 * len(single["paths"])
+    for target, verdict in verdicts.items():
+        expected = {"n/a"} if " window, " in target else {"PASS", "MISS"}
+        assert verdict in expected, f"{target}: {verdict}"
 
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))

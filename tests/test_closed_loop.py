@@ -150,9 +150,13 @@ def test_zero_output_nonlinear_and_doyle():
             base = cl.simulate(task, p, zero, cl.initial_state(task, p, zero, x0), W, V,
                                prepared=True)
             m, _ = models.prepare(theta)
-            tr = cl.simulate(task, p, theta, cl.initial_state(task, p, m, x0), W, V)
-            np.testing.assert_array_equal(tr.x, base.x)
+            s0 = cl.initial_state(task, p, m, x0)
+            tr = cl.simulate(task, p, theta, s0, W, V, path="generic")
+            np.testing.assert_array_equal(tr.x, base.x)            # bit for bit
             np.testing.assert_array_equal(tr.g, base.g)
+            # the fused LTI path (Doyle) regroups the same products: equal to rounding
+            fast = cl.simulate(task, p, theta, s0, W, V)
+            np.testing.assert_allclose(fast.x, base.x, rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------
