@@ -26,16 +26,16 @@ it reports the median time of
   gradient;
 * **forward** = ``models.prepare`` + ``closed_loop.rollout`` (with its caches);
 * **backward** = window - forward, and the ratio backward / forward;
-
-where the library has a fast path for the loop (``youla_ref.fused``, taken by
-``loss_and_grad`` and ``simulate`` by default where it applies: Doyle's LTI loop; the
-cart-pole's 64 per-sample plants and the nonlinear plant are not), both paths are
-timed: the fused window is the one judged and projected (training uses it), with
-``simulate`` (the fused forward, without caches) as its forward; the generic window
-(``path="generic"``) with prepare + rollout as its forward;
 * **test** (ensemble only, workloads with a test) = ``closed_loop.simulate`` (forward,
   no caches) with the test batch, over min(T, test horizon) steps, scaled linearly to
   the test horizon (the cost per step of ``simulate`` does not depend on the horizon).
+
+Where the library has a fast path for the loop (``youla_ref.fused``, taken by
+``loss_and_grad`` and ``simulate`` by default where it applies: Doyle's LTI loop, not
+the cart-pole's 64 per-sample plants nor the nonlinear plant), both paths are timed,
+since prepare + rollout is the generic forward only: the fused window, judged and
+projected (training uses it), with ``simulate`` (the fused forward, without caches) as
+its forward; and the generic window (``path="generic"``) with prepare + rollout.
 
 The parameters are those training starts from (zero output); the arithmetic is dense,
 so their values do not change the cost.
@@ -43,7 +43,7 @@ so their values do not change the cost.
 Targets (from the issue; printed next to the numbers, judged PASS / MISS as measured,
 never adjusted): single-seed window <= 140 ms (nonlinear), <= 280 ms (cart-pole),
 <= 10 ms (Doyle); Doyle 10-seed ensemble window <= 20 ms (in total); backward <= 2 x
-forward (every workload, one seed and ensemble). The millisecond targets are for
+forward (every workload, one seed and ensemble, every path timed). The millisecond targets are for
 T = 200 windows: at another ``--horizon`` (e.g. ``--quick``) they are reported as n/a.
 
 Projected wall time of a paper-scale run::
@@ -74,8 +74,9 @@ observer size no and a filter (n, m, p) = (states, inputs, outputs)::
     3,5 filter r = C s + D e, s+ = A s + B e        2 B p (n + m) + p B + 2 B n (n + m) + n B
         (W2 on ytilde; "no filter" is n = 0, D = I; W1 is always "no filter" here)
     6 u = Kx xhat + Ky y + utilde                   2 B nu (no + ny) + 2 nu B
-    7 observer, linear: A xhat + B u + L (y - C xhat)   2 B no (no + nu) + 4 B ny no + ny B + 2 no B
-               nonlinear: xhat + dt f_o(xhat, y, u)     45 B (f 10, C xhat 12, - 2, L 12, + 3, dt 3, + 3)
+    7 observer, linear: A xhat + B u              2 B no (no + nu) + 4 B ny no + ny B + 2 no B
+                    + L (y - C xhat)
+               nonlinear: xhat + dt f_o(..)     45 B (f 10, C xhat 12, - 2, L 12, + 3, dt 3, + 3)
     8 cost, quadratic: x^T Qc x + u^T Rc u          2 B (nx^2 + nu^2) + 2 B (nx + nu) + B
             economic: |u| + 500 max(|u| - 15, 0)    8 nu B (incl. sign(u), |u| > 15 for the cache)
     9 plant, linear: A x + B u + Bw w               2 B nx (nx + nu + nw) + 2 nx B
@@ -87,7 +88,8 @@ observer size no and a filter (n, m, p) = (states, inputs, outputs)::
     8 cost, quadratic: (Q + Q^T) x, * g_bar         2 B (nx^2 + nu^2) + nx^2 + nu^2 + B (nx + nu)
             economic: g_bar sign(u) (1 + 500 [..])  4 nu B
       x_bar, u_bar += cost's                        (nx + nu) B
-    7 observer, linear: L^T, A^T - C^T, B^T         2 B ny no + 2 B no^2 + 2 B no ny + no B + 2 B nu no
+    7 observer, linear: L^T, A^T - C^T, B^T         2 B ny no + 2 B no^2 + 2 B no ny + no B
+                                                    + 2 B nu no
                nonlinear: dt, L^T, f_vjp, C^T, +    45 B (3, 12, 12, 15, 3)
       u_bar += observer's                           nu B
     6 xhat_bar += Kx^T u_bar, y_bar += Ky^T u_bar   2 B nu (no + ny) + (no + ny) B
@@ -394,7 +396,8 @@ def verdicts(results: dict[str, dict[str, Any]], horizon: int) -> list[dict[str,
     for name, which, bound in TIME_TARGETS:
         if name in results:
             r = results[name][which]
-            ok = "n/a" if horizon != PAPER_HORIZON else ("PASS" if r["window"] <= bound else "MISS")
+            ok = ("n/a" if horizon != PAPER_HORIZON
+                  else "PASS" if r["window"] <= bound else "MISS")
             seeds = "1 seed" if which == "single" else f"{r['models']} seeds (total)"
             rows.append(dict(target=f"{name} window, {seeds}", value=r["window"], bound=bound,
                              unit="s", verdict=ok))
@@ -474,8 +477,8 @@ def format_report(res: dict[str, Any]) -> str:
                    "default (targets and projections use it); its forward is timed with "
                    "simulate (the fused forward, no caches), the generic row's with prepare + "
                    "rollout; MFLOP is the generic count for both")
-    shares = ", ".join(f"{n} {100 * r['single']['flops']['ren'] / r['single']['flops']['window']:.0f}%"
-                       for n, r in res["results"].items())
+    single_flops = {n: r["single"]["flops"] for n, r in res["results"].items()}
+    shares = ", ".join(f"{n} {100 * f['ren'] / f['window']:.0f}%" for n, f in single_flops.items())
     out.append(f"REN step + step_vjp share of the window flops: {shares}")
     out += ["", "Targets (issue):"]
     for t in res["targets"]:
