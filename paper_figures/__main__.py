@@ -22,9 +22,11 @@ from pathlib import Path
 # A new figure or table is one line here, in paper order.
 FIGURES: dict[str, str] = {
     "fig3": "paper_figures.fig03_example1",
+    "fig7": "paper_figures.fig07_nonlinear",
+    "fig8": "paper_figures.fig08_doyle",
 }
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+from paper_figures.common import DEFAULT_OUT  # noqa: E402
 
 
 def canonical_name(name: str) -> str:

@@ -14,16 +14,15 @@ Run with ``python -m paper_figures fig3`` (or ``python -m paper_figures.fig03_ex
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
+from paper_figures.common import DEFAULT_OUT, figure_main, figure_runner
 from paper_figures.style import WONG, new_figure, save_figure, units
 from youla_ref.systems import example1
 
 NAME = "fig03_example1"
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 
 # Spec 1.3, sizes in the authors' units (0.75 pt): 400 x 200 units = 300 x 150 pt.
 SIZE_UNITS = (400, 200)
@@ -73,50 +72,15 @@ def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
     return save_figure(fig, out_dir, NAME)
 
 
-def run(scale: str = "paper", out_dir: Path | str = DEFAULT_OUT,
-        plot_only: bool = False) -> list[Path]:
-    """Compute (or load) the results and draw Fig 3.
+def _compute(scale: str) -> dict[str, np.ndarray]:
+    return compute()              # no training: the same at every scale
 
-    Parameters
-    ----------
-    scale : {"quick", "paper"}
-        Accepted for the common interface; this figure is the same at both.
-    out_dir : Path
-        Folder for the figure files and the results cache.
-    plot_only : bool
-        Re-plot from ``<out_dir>/fig03_example1.npz`` without simulating.
 
-    Returns
-    -------
-    list of Path
-        Files written: the results cache (unless ``plot_only``), PDF, PNG.
-    """
-    if scale not in ("quick", "paper"):
-        raise ValueError(f"scale must be 'quick' or 'paper', got {scale!r}")
-    out_dir = Path(out_dir)
-    cache = out_dir / f"{NAME}.npz"
-    written: list[Path] = []
-    if plot_only:
-        if not cache.exists():
-            raise FileNotFoundError(f"{cache} not found: run without --plot-only first")
-        with np.load(cache) as data:
-            results = {key: data[key] for key in data.files}
-    else:
-        results = compute()
-        out_dir.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, **results)
-        written.append(cache)
-    return written + plot(results, out_dir)
+run = figure_runner(NAME, _compute, plot, per_scale=False)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scale", choices=("quick", "paper"), default="paper")
-    parser.add_argument("--plot-only", action="store_true")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    args = parser.parse_args(argv)
-    for path in run(args.scale, args.out, args.plot_only):
-        print(path)
+    figure_main(run, __doc__.splitlines()[0], argv)
 
 
 if __name__ == "__main__":

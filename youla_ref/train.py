@@ -32,7 +32,7 @@ import numpy as np
 from . import closed_loop, models, optim, tree
 
 __all__ = ["TrainConfig", "TestSet", "TrainState", "TrainingError", "train", "test_cost",
-           "save_state", "load_state", "stack_draws"]
+           "save_state", "load_state", "stack_draws", "select_seed"]
 
 
 @dataclass(frozen=True)
@@ -219,9 +219,9 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
             t_last = now
             done = k - start_epoch
             eta = (now - t_start) / done * (last_epoch - k)
-            last_test = np.mean(state.test_cost[-1]) if state.test_cost else float("nan")
-            progress(f"{label}epoch {k}/{config.epochs}  train loss {np.mean(loss):.4g}  "
-                     f"last test {last_test:.4g}  elapsed {_format_seconds(now - t_start)}  "
+            tested = f"  last test {np.mean(state.test_cost[-1]):.4g}" if state.test_cost else ""
+            progress(f"{label}epoch {k}/{config.epochs}  train loss {np.mean(loss):.4g}"
+                     f"{tested}  elapsed {_format_seconds(now - t_start)}  "
                      f"ETA {_format_seconds(eta)}")
     return state
 
@@ -290,3 +290,15 @@ def load_state(path: str | Path, theta_template: Any) -> TrainState:
                           epoch=int(z["epoch"]), train_loss=list(z["train_loss"]),
                           test_epochs=[int(e) for e in z["test_epochs"]],
                           test_cost=list(z["test_cost"]), checkpoints=checkpoints)
+
+
+def select_seed(theta: Any, s: int) -> Any:
+    """Model ``s`` of an ensemble as a single model (the leading axis removed)."""
+    S = _n_seeds(theta)
+    if S is None or not (0 <= s < S):
+        raise ValueError(f"seed index must lie in 0..{(S or 1) - 1} of an ensemble, got {s}")
+    one = tree.tree_map(lambda a: np.array(a[s]), theta)
+    cfg = getattr(one, "config", None)
+    if cfg is not None and hasattr(cfg, "ensemble"):
+        one = dataclasses.replace(one, config=dataclasses.replace(cfg, ensemble=None))
+    return one

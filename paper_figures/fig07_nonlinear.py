@@ -1,0 +1,126 @@
+"""Fig. 7: economic cost on the nonlinear system (experiments.md Sec. 2).
+
+(a) Test cost during training of the Youla-REN: min-max band over seeds and the mean,
+with the base controller's cost (dashed). (b) u and x2 rollouts of a trained
+Youla-REN (seed 0, final parameters) against the base controller, with the +-u_max
+lines. All seeds train together as one ensemble; the base cost and every rollout are
+computed in the same run.
+
+    python -m paper_figures fig7 --scale quick|paper [--plot-only]
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from youla_ref import closed_loop as cl
+from youla_ref import models, train
+from youla_ref.systems import nonlinear as nl
+
+from .common import band, figure_main, figure_runner
+from .style import WONG, apply_style, figsize, save_figure, units
+
+NAME = "fig07_nonlinear"
+
+# spec Sec. 2.6 / 2.7 (paper) and a reduced scale with the same structure (quick)
+SETTINGS = {
+    "paper": dict(seeds=10, epochs=2500, batch=32, test_batch=64, learning_rate=3e-4,
+                  drop_fractions=(0.5, 0.75), test_every=1, plot_epochs=2000),
+    "quick": dict(seeds=2, epochs=40, batch=8, test_batch=16, learning_rate=3e-4,
+                  drop_fractions=(0.5, 0.75), test_every=4, plot_epochs=32),
+}
+HORIZON = nl.HORIZON                  # 200 steps = 10 s, one window per episode
+FIG7B_BATCH = 64
+
+
+def compute(scale: str) -> dict:
+    """Train the Youla-REN ensemble, evaluate the base cost and the (b) rollouts."""
+    s = SETTINGS[scale]
+    S = s["seeds"]
+    t0 = time.perf_counter()
+    task, policy = nl.task(), cl.Policy("youla")
+    rngs = [np.random.default_rng(seed) for seed in range(S)]      # one training generator per seed
+    theta0 = nl.policy_model(rngs, ensemble=S)                      # drawn first from each generator
+    test = train.TestSet(*nl.test_set(batch=s["test_batch"], horizon=HORIZON))
+    config = train.TrainConfig(epochs=s["epochs"], batch=s["batch"], window=HORIZON,
+                               episode=HORIZON, learning_rate=s["learning_rate"],
+                               drop_fractions=s["drop_fractions"], test_every=s["test_every"])
+    state = train.train(task, policy, theta0, rngs, config, test, label="[fig7] ")
+    # the base controller: the same closed-loop code with a zero policy (spec Sec. 0.9)
+    zero = models.zero_map(2, 1)
+    J_base = _test_cost_of(task, zero, test)
+    # (b): seed 0's final model and the base controller on the same ICs and noise
+    fig_b = nl.fig7b_set(batch=FIG7B_BATCH, horizon=HORIZON)
+    youla = _rollout(task, policy, train.select_seed(state.theta, 0), fig_b, prepared=False)
+    base = _rollout(task, policy, zero, fig_b, prepared=True)
+    return {
+        "test_epochs": np.array(state.test_epochs), "test_cost": np.array(state.test_cost),
+        "train_loss": np.array(state.train_loss), "J_base": np.array(J_base),
+        "t": np.arange(HORIZON) * nl.DT,
+        "u_youla": youla.u[:, 0, :], "x2_youla": youla.x[:-1, 1, :],
+        "u_base": base.u[:, 0, :], "x2_base": base.x[:-1, 1, :],
+        "u_max": np.array(nl.U_MAX), "wall_seconds": np.array(time.perf_counter() - t0),
+        "config": dict(scale=scale, **{k: v for k, v in s.items()}, horizon=HORIZON),
+    }
+
+
+def _test_cost_of(task, model, test: train.TestSet) -> float:
+    policy = cl.Policy("youla")
+    state0 = cl.initial_state(task, policy, model, test.x0)
+    return float(cl.simulate(task, policy, model, state0, test.W, test.V, prepared=True).g.mean())
+
+
+def _rollout(task, policy, theta, data, prepared: bool):
+    m = theta if prepared else models.prepare(theta)[0]
+    state0 = cl.initial_state(task, policy, m, data.x0)
+    return cl.simulate(task, policy, m, state0, data.W, data.V, prepared=True)
+
+
+def plot(results: dict, out_dir: Path) -> list[Path]:
+    """Paper layout (single column): (a) on top, (b) as two stacked axes below."""
+    apply_style(font_size_units=12)
+    import matplotlib.pyplot as plt
+
+    cfg = results["config"]
+    J_base = float(results["J_base"])
+    fig = plt.figure(figsize=figsize(336, 420))
+    grid = fig.add_gridspec(3, 1, height_ratios=[1.3, 0.8, 0.8])
+    ax_a = fig.add_subplot(grid[0])
+    x = results["test_epochs"] + 1                   # index of the test-cost array, 1-based
+    band(ax_a, x, results["test_cost"], WONG[3], label="Youla", linewidth=units(2))
+    ax_a.axhline(J_base, color=WONG[2], linestyle="--", linewidth=units(2), label="Base")
+    ax_a.set_xlim(0, cfg["plot_epochs"])
+    ax_a.set_ylim(0, 1.1 * J_base)
+    ax_a.set_xlabel("Training epochs")
+    ax_a.set_ylabel("Test cost")
+    ax_a.set_title("(a) Test cost during training", fontsize="medium")
+    ax_a.legend(loc="upper right")
+    ax_u = fig.add_subplot(grid[1])
+    ax_x = fig.add_subplot(grid[2], sharex=ax_u)
+    t = results["t"]
+    for key, colour in (("base", WONG[2]), ("youla", WONG[3])):     # base drawn first
+        ax_u.plot(t, results[f"u_{key}"], color=colour, alpha=0.3, linewidth=units(1))
+        ax_x.plot(t, results[f"x2_{key}"], color=colour, alpha=0.3, linewidth=units(1))
+    u_max = float(results["u_max"])
+    for level in (u_max, -u_max):
+        ax_u.axhline(level, color="#8c564b", linestyle=":", linewidth=units(2))
+    ax_u.set_ylabel("$u$")
+    ax_u.tick_params(labelbottom=False)
+    ax_u.set_title("(b) Trajectory rollouts of $u$ and $x_2$", fontsize="medium")
+    ax_x.set_ylabel("$x_2$")
+    ax_x.set_xlabel("Time (s)")
+    ax_x.set_xlim(0, 6)
+    return save_figure(fig, out_dir, NAME)
+
+
+run = figure_runner(NAME, compute, plot)
+
+
+def main(argv: list[str] | None = None) -> None:
+    figure_main(run, __doc__.splitlines()[0], argv)
+
+
+if __name__ == "__main__":
+    main()
