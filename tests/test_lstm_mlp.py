@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from youla_ref import gradcheck, lstm, mlp, tree
+from youla_ref import gradcheck, lstm, mlp, models, tree
 
 TOL = 1e-6  # relative error of float64 central differences with h = 1e-6
 EXACT = 1e-12
@@ -111,17 +111,17 @@ def test_rollout_vjp_directional(kind, ensemble):
     p = _make(kind, seed=5, ensemble=ensemble, perturb=0.3 if kind == "lstm" else 0.1)
     rng = np.random.default_rng(6)
     q0, R = _signals(mod, p, rng, batch=3, horizon=horizon)
-    Q, OUT, cache = mod.rollout(p, q0, R)
+    Q, OUT, cache = models.rollout(p, q0, R)
     assert Q.shape == (horizon + 1,) + q0.shape and OUT.shape[0] == horizon
     if kind == "mlp":
         assert _min_abs_preactivation(cache.steps) > 1e-4
     Q_w, OUT_w = rng.standard_normal(Q.shape), rng.standard_normal(OUT.shape)
 
     def loss(th):
-        Qt, OUTt, _ = mod.rollout(th["p"], th["q0"], th["R"])
+        Qt, OUTt, _ = models.rollout(th["p"], th["q0"], th["R"])
         return float(np.vdot(Q_w, Qt) + np.vdot(OUT_w, OUTt))
 
-    p_bar, q0_bar, R_bar = mod.rollout_vjp(Q_w, OUT_w, cache)
+    p_bar, q0_bar, R_bar = models.rollout_vjp(Q_w, OUT_w, cache)
     theta = {"p": p, "q0": q0, "R": R}
     for trial in range(3):
         err, analytic, numeric = gradcheck.directional_error(
@@ -136,14 +136,14 @@ def test_rollout_matches_steps_and_vjp_of_steps(kind):
     p = _make(kind, seed=7, perturb=0.1)
     rng = np.random.default_rng(8)
     q0, R = _signals(mod, p, rng, batch=2, horizon=5)
-    Q, OUT, cache = mod.rollout(p, q0, R)
+    Q, OUT, cache = models.rollout(p, q0, R)
     q, caches = q0, []
     for t in range(5):
         q, out, c = mod.step(p, q, R[t])
         caches.append(c)
         assert np.array_equal(q, Q[t + 1]) and np.array_equal(out, OUT[t])
     OUT_w = rng.standard_normal(OUT.shape)
-    p_bar, q0_bar, R_bar = mod.rollout_vjp(None, OUT_w, cache)
+    p_bar, q0_bar, R_bar = models.rollout_vjp(None, OUT_w, cache)
     lam, acc = np.zeros_like(q0), tree.zeros_like(p)
     for t in reversed(range(5)):
         pb, lam, rb = mod.step_vjp(lam, OUT_w[t], caches[t])
@@ -170,7 +170,7 @@ def test_zero_output_is_exactly_zero(kind, nu, nh, ny, delays, batch, seed, scal
     q, R = _signals(mod, p, rng, batch, horizon=4, scale=scale)
     q_next, out, _ = mod.step(p, q, scale * R[0])
     assert np.all(out == 0.0)
-    _, OUT, _ = mod.rollout(p, q, scale * R)
+    _, OUT, _ = models.rollout(p, q, scale * R)
     assert np.all(OUT == 0.0)
 
 
@@ -202,12 +202,12 @@ def test_ensemble_equals_separate_models(kind, nu, nh, ny, delays, seed, one_gen
     pe = _perturbed(pe, rng, 0.2)  # generic values (nonzero biases), same for both
     singles = [tree.tree_map(lambda a, k=k: a[k].copy(), pe) for k in range(S)]
     q0, R = _signals(mod, pe, rng, batch, horizon=horizon)
-    Q, OUT, cache = mod.rollout(pe, q0, R)
+    Q, OUT, cache = models.rollout(pe, q0, R)
     Q_w, OUT_w = rng.standard_normal(Q.shape), rng.standard_normal(OUT.shape)
-    p_bar, q0_bar, R_bar = mod.rollout_vjp(Q_w, OUT_w, cache)
+    p_bar, q0_bar, R_bar = models.rollout_vjp(Q_w, OUT_w, cache)
     for k in range(S):
-        Qk, OUTk, ck = mod.rollout(singles[k], q0[k], R[:, k])
-        pk_bar, q0k_bar, Rk_bar = mod.rollout_vjp(Q_w[:, k], OUT_w[:, k], ck)
+        Qk, OUTk, ck = models.rollout(singles[k], q0[k], R[:, k])
+        pk_bar, q0k_bar, Rk_bar = models.rollout_vjp(Q_w[:, k], OUT_w[:, k], ck)
         assert np.allclose(Qk, Q[:, k], rtol=0, atol=EXACT)
         assert np.allclose(OUTk, OUT[:, k], rtol=0, atol=EXACT)
         assert np.allclose(q0k_bar, q0_bar[k], rtol=0, atol=EXACT)
@@ -289,8 +289,8 @@ def test_lstm_large_preactivations_no_warnings():
     rng = np.random.default_rng(3)
     q, R = _signals(lstm, p, rng, batch=3, horizon=6, scale=100.0)
     with np.errstate(all="raise"):
-        Q, OUT, cache = lstm.rollout(p, q, 100.0 * R)
-        p_bar, q0_bar, R_bar = lstm.rollout_vjp(None, np.ones_like(OUT), cache)
+        Q, OUT, cache = models.rollout(p, q, 100.0 * R)
+        p_bar, q0_bar, R_bar = models.rollout_vjp(None, np.ones_like(OUT), cache)
     assert np.all(np.isfinite(Q)) and np.all(np.isfinite(q0_bar)) and tree.all_finite(p_bar)
 
 
@@ -349,7 +349,7 @@ def test_mlp_delay_line_hand_example():
         assert out[0, 0] == out_hand[t]
         assert np.array_equal(q[:, 0], np.array(q_hand[t], dtype=float))
     # the same through a rollout from empty delay lines
-    Q, OUT, _ = mlp.rollout(p, np.zeros((5, 1)), np.array(r).reshape(4, 1, 1))
+    Q, OUT, _ = models.rollout(p, np.zeros((5, 1)), np.array(r).reshape(4, 1, 1))
     assert np.array_equal(OUT[:, 0, 0], np.array(out_hand))
     assert np.array_equal(Q[1:, :, 0], np.array(q_hand, dtype=float))
 
@@ -405,12 +405,12 @@ def test_bad_signals_raise(kind):
     with pytest.raises(ValueError, match="q must have shape"):
         mod.step(p, q[None], r[None])                # ensemble axis on a single model
     with pytest.raises(ValueError, match="R must have shape"):
-        mod.rollout(p, q, r)                         # missing time axis
+        models.rollout(p, q, r)                      # missing time axis
     with pytest.raises(ValueError, match="q0 must have shape"):
-        mod.rollout(p, np.zeros((nq, 2, 1)), rng.standard_normal((3, nq, 2, 1)))
-    _, _, cache = mod.rollout(p, q, np.zeros((0, p.nu, 2)))
+        models.rollout(p, np.zeros((nq, 2, 1)), rng.standard_normal((3, nq, 2, 1)))
+    _, _, cache = models.rollout(p, q, np.zeros((0, p.nu, 2)))
     with pytest.raises(ValueError, match="at least one step"):
-        mod.rollout_vjp(None, None, cache)
+        models.rollout_vjp(None, None, cache)
     with pytest.raises(ValueError, match="one aux per cache"):
         mod.step_vjp_params([], [])
 
@@ -426,8 +426,8 @@ def test_bad_params_raise(kind):
     with pytest.raises(ValueError, match="non-finite"):
         mod.step(dataclasses.replace(p, **{name: bad}), q, r)
     with pytest.raises(ValueError, match="non-finite"):
-        mod.rollout(dataclasses.replace(p, **{name: np.full_like(bad, np.inf)}), q,
-                    np.zeros((2,) + r.shape))
+        models.rollout(dataclasses.replace(p, **{name: np.full_like(bad, np.inf)}), q,
+                       np.zeros((2,) + r.shape))
     last = tree.leaves(p)[-1]
     with pytest.raises(ValueError, match="must have shape"):
         mod.step(dataclasses.replace(p, **{last[0]: np.zeros((last[1].shape[0] + 1, 1))}), q, r)

@@ -9,10 +9,12 @@ The equations are the standard ones; the initialisation is the authors' own
     f, i, o = sigmoid(z_f), sigmoid(z_i), sigmoid(z_o),   g = tanh(z_g)
     c+  = f * c + i * g,      h+ = o * tanh(c+),      out = C h+ + by
 
-The model exposes the same interface as the REN (:mod:`youla_ref.ren`): ``step``,
-``step_vjp_signals``, ``step_vjp_params``, ``step_vjp``, ``rollout``, ``rollout_vjp``,
-so a closed loop can use either. The input is called ``r`` (it is y, or a filtered
-innovation, depending on the loop) and the output ``out`` (u, or utilde).
+The model exposes the same step interface as the REN (:mod:`youla_ref.ren`): ``step``,
+``step_vjp_signals``, ``step_vjp_params``, ``step_vjp``, so a closed loop can use
+either; rollouts and their BPTT are the generic :func:`youla_ref.models.rollout` and
+:func:`youla_ref.models.rollout_vjp`, written once for every model. The input is
+called ``r`` (it is y, or a filtered innovation, depending on the loop) and the output
+``out`` (u, or utilde).
 
 Symbols (one model; with an ensemble every parameter gains a leading axis of length S,
 and signals carry the same leading axis)
@@ -44,11 +46,12 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from ._checks import check_signal, check_size
 from .ren import T, fold_time
 
 __all__ = [
-    "LSTM", "StepCache", "StepAux", "RolloutCache", "init", "state_size", "sigmoid",
-    "step", "step_vjp_signals", "step_vjp_params", "step_vjp", "rollout", "rollout_vjp",
+    "LSTM", "StepCache", "StepAux", "init", "state_size", "sigmoid",
+    "step", "step_vjp_signals", "step_vjp_params", "step_vjp",
 ]
 
 
@@ -94,12 +97,6 @@ class LSTM:
         return {k: lead + s for k, s in shapes.items()}
 
 
-def _check_size(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _init_one(nu: int, nh: int, ny: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One model, draw order A, B, C (spec Sec. 5.1)."""
     def draw(rows: int, cols: int) -> np.ndarray:
@@ -139,13 +136,13 @@ def init(nu: int, nh: int, ny: int, rng: Any, *, zero_output: bool = True,
     p : LSTM, A (*lead, 4 nh, nh), B (*lead, 4 nh, nu), C (*lead, ny, nh),
         bx (*lead, 4 nh, 1), by (*lead, ny, 1) with lead = () or (S,).
     """
-    nu, nh, ny = _check_size("nu", nu, 1), _check_size("nh", nh, 1), _check_size("ny", ny, 1)
+    nu, nh, ny = check_size("nu", nu, 1), check_size("nh", nh, 1), check_size("ny", ny, 1)
     if ensemble is None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
         fields = _init_one(nu, nh, ny, rng)
     else:
-        S = _check_size("ensemble", ensemble, 1)
+        S = check_size("ensemble", ensemble, 1)
         rngs = [rng] * S if isinstance(rng, np.random.Generator) else \
             (list(rng) if isinstance(rng, (list, tuple)) else [])
         if len(rngs) != S or not all(isinstance(g, np.random.Generator) for g in rngs):
@@ -191,14 +188,6 @@ def sigmoid(z: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * z))
 
 
-def _check_signal(name: str, a: Any, n: int, lead: tuple[int, ...], batch: int | None) -> None:
-    if not isinstance(a, np.ndarray) or a.ndim != len(lead) + 2 or a.shape[:-1] != lead + (n,) \
-            or (batch is not None and a.shape[-1] != batch):
-        want = lead + (n, "batch" if batch is None else batch)
-        got = getattr(a, "shape", type(a).__name__)
-        raise ValueError(f"{name} must have shape {want}, got {got}")
-
-
 class StepCache(NamedTuple):
     """What :func:`step_vjp_signals` and :func:`step_vjp_params` read (all (*lead, ., batch))."""
 
@@ -221,25 +210,6 @@ class StepAux(NamedTuple):
     out_bar: np.ndarray  # (ny, batch) output cotangent
 
 
-def _step(p: LSTM, q: np.ndarray, r: np.ndarray):
-    """:func:`step` without the parameter validation (rollouts validate once)."""
-    nh = p.nh
-    _check_signal("q", q, 2 * nh, p.lead, None)
-    _check_signal("r", r, p.nu, p.lead, q.shape[-1])
-    h, c = q[..., :nh, :], q[..., nh:, :]
-    z = p.A @ h + p.B @ r + p.bx                                       # (4nh, batch)
-    f = sigmoid(z[..., :nh, :])                                        # (nh, batch)
-    i = sigmoid(z[..., nh:2 * nh, :])
-    o = sigmoid(z[..., 2 * nh:3 * nh, :])
-    g = np.tanh(z[..., 3 * nh:, :])
-    c_next = f * c + i * g
-    tanh_c_next = np.tanh(c_next)
-    h_next = o * tanh_c_next
-    out = p.C @ h_next + p.by                                          # (ny, batch)
-    q_next = np.concatenate([h_next, c_next], axis=-2)                 # (2nh, batch)
-    return q_next, out, StepCache(p, h, c, r, f, i, o, g, tanh_c_next, h_next)
-
-
 def step(p: LSTM, q: np.ndarray, r: np.ndarray):
     """One LSTM step (spec Sec. 5.1); the output uses the new hidden state.
 
@@ -256,7 +226,21 @@ def step(p: LSTM, q: np.ndarray, r: np.ndarray):
     cache : StepCache
     """
     _validate(p)
-    return _step(p, q, r)
+    nh = p.nh
+    check_signal("q", q, 2 * nh, p.lead, None)
+    check_signal("r", r, p.nu, p.lead, q.shape[-1])
+    h, c = q[..., :nh, :], q[..., nh:, :]
+    z = p.A @ h + p.B @ r + p.bx                                       # (4nh, batch)
+    f = sigmoid(z[..., :nh, :])                                        # (nh, batch)
+    i = sigmoid(z[..., nh:2 * nh, :])
+    o = sigmoid(z[..., 2 * nh:3 * nh, :])
+    g = np.tanh(z[..., 3 * nh:, :])
+    c_next = f * c + i * g
+    tanh_c_next = np.tanh(c_next)
+    h_next = o * tanh_c_next
+    out = p.C @ h_next + p.by                                          # (ny, batch)
+    q_next = np.concatenate([h_next, c_next], axis=-2)                 # (2nh, batch)
+    return q_next, out, StepCache(p, h, c, r, f, i, o, g, tanh_c_next, h_next)
 
 
 def step_vjp_signals(q_next_bar: np.ndarray | None, out_bar: np.ndarray | None,
@@ -351,80 +335,3 @@ def step_vjp(q_next_bar: np.ndarray | None, out_bar: np.ndarray | None, cache: S
     """
     q_bar, r_bar, aux = step_vjp_signals(q_next_bar, out_bar, cache)
     return step_vjp_params([cache], [aux]), q_bar, r_bar
-
-
-# ---------------------------------------------------------------------------------
-# Rollouts
-# ---------------------------------------------------------------------------------
-
-class RolloutCache(NamedTuple):
-    p: LSTM
-    steps: list
-
-
-def rollout(p: LSTM, q0: np.ndarray, R: np.ndarray):
-    """Run the LSTM over an input sequence.
-
-    Parameters
-    ----------
-    q0 : (*lead, 2 nh, batch) initial state [h_0; c_0]
-    R : (T, *lead, nu, batch) inputs r_0 .. r_{T-1}
-
-    Returns
-    -------
-    Q : (T + 1, *lead, 2 nh, batch) states q_0 .. q_T
-    OUT : (T, *lead, ny, batch) outputs out_0 .. out_{T-1}
-    cache : RolloutCache
-    """
-    _validate(p)
-    _check_signal("q0", q0, 2 * p.nh, p.lead, None)
-    if not isinstance(R, np.ndarray) or R.ndim != q0.ndim + 1:
-        raise ValueError(f"R must have shape (T, *lead, nu={p.nu}, batch), got "
-                         f"{getattr(R, 'shape', type(R).__name__)}")
-    horizon = R.shape[0]
-    Q = np.empty((horizon + 1,) + q0.shape)
-    OUT = np.empty((horizon,) + p.lead + (p.ny, q0.shape[-1]))
-    Q[0] = q0
-    steps = []
-    for t in range(horizon):
-        Q[t + 1], OUT[t], c = _step(p, Q[t], R[t])
-        steps.append(c)
-    return Q, OUT, RolloutCache(p, steps)
-
-
-def rollout_vjp(Q_bar: np.ndarray | None, OUT_bar: np.ndarray | None, cache: RolloutCache):
-    """Backpropagation through time for :func:`rollout`.
-
-    Adjoint recursion, with lambda_t the cotangent of q_t:
-
-        lambda_T = Q_bar_T,
-        (lambda_t', R_bar_t, aux_t) = step_vjp_signals(lambda_{t+1}, OUT_bar_t, cache_t),
-        lambda_t = lambda_t' + Q_bar_t,                      t = T-1, ..., 0,
-
-    then p_bar = step_vjp_params(caches, auxes), one product per parameter over all
-    steps. Either cotangent may be None (zero).
-
-    Parameters
-    ----------
-    Q_bar : (T + 1, *lead, 2 nh, batch) or None
-    OUT_bar : (T, *lead, ny, batch) or None
-
-    Returns
-    -------
-    p_bar : LSTM, q0_bar : (*lead, 2 nh, batch), R_bar : (T, *lead, nu, batch)
-    """
-    p, steps = cache
-    horizon = len(steps)
-    if horizon == 0:
-        raise ValueError("rollout_vjp needs a rollout of at least one step")
-    lam = np.zeros(steps[0].h.shape[:-2] + (2 * p.nh, steps[0].h.shape[-1]))
-    if Q_bar is not None:
-        lam = lam + Q_bar[horizon]
-    R_bar = np.empty((horizon,) + steps[0].r.shape)
-    auxes: list = [None] * horizon
-    for t in reversed(range(horizon)):
-        lam, R_bar[t], auxes[t] = step_vjp_signals(
-            lam, None if OUT_bar is None else OUT_bar[t], steps[t])
-        if Q_bar is not None:
-            lam = lam + Q_bar[t]
-    return step_vjp_params(steps, auxes), lam, R_bar

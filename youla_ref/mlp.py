@@ -23,9 +23,10 @@ so that the network input is simply ``z_t = [r_t; q_t]``:
 
 i.e. each half shifts down by one block, the newest value enters at the top of its
 half and the oldest leaves at the bottom. q_0 = 0 is the "zeros before the episode
-start" of the spec. The model exposes the REN's interface (:mod:`youla_ref.ren`):
-``step``, ``step_vjp_signals``, ``step_vjp_params``, ``step_vjp``, ``rollout``,
-``rollout_vjp``.
+start" of the spec. The model exposes the REN's step interface (:mod:`youla_ref.ren`):
+``step``, ``step_vjp_signals``, ``step_vjp_params``, ``step_vjp``; rollouts and their
+BPTT are the generic :func:`youla_ref.models.rollout` and
+:func:`youla_ref.models.rollout_vjp`, written once for every model.
 
 Symbols (one model; with an ensemble every parameter gains a leading axis of length S,
 and signals carry the same leading axis)
@@ -56,12 +57,13 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from ._checks import check_signal, check_size
 from .ren import T, fold_time
 from .tree import static
 
 __all__ = [
-    "MLP", "StepCache", "StepAux", "RolloutCache", "init", "state_size",
-    "step", "step_vjp_signals", "step_vjp_params", "step_vjp", "rollout", "rollout_vjp",
+    "MLP", "StepCache", "StepAux", "init", "state_size",
+    "step", "step_vjp_signals", "step_vjp_params", "step_vjp",
 ]
 
 
@@ -110,12 +112,6 @@ class MLP:
         return {k: lead + s for k, s in shapes.items()}
 
 
-def _check_size(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _init_one(nz: int, n1: int, n2: int, ny: int,
               rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One model, draw order W1, W2, W3 (W3 is drawn even when it is then zeroed)."""
@@ -156,19 +152,19 @@ def init(nu: int, widths: Sequence[int], ny: int, rng: Any, *, delays: int = 10,
     p : MLP, W1 (*lead, n1, d (nu + ny)), b1 (*lead, n1, 1), W2 (*lead, n2, n1),
         b2 (*lead, n2, 1), W3 (*lead, ny, n2), b3 (*lead, ny, 1).
     """
-    nu, ny = _check_size("nu", nu, 1), _check_size("ny", ny, 1)
-    delays = _check_size("delays", delays, 1)
+    nu, ny = check_size("nu", nu, 1), check_size("ny", ny, 1)
+    delays = check_size("delays", delays, 1)
     widths = tuple(widths) if isinstance(widths, (tuple, list)) else widths
     if not isinstance(widths, tuple) or len(widths) != 2:
         raise ValueError(f"widths must be two hidden widths (n1, n2), got {widths!r}")
-    n1, n2 = (_check_size(f"widths[{k}]", w, 1) for k, w in enumerate(widths))
+    n1, n2 = (check_size(f"widths[{k}]", w, 1) for k, w in enumerate(widths))
     nz = delays * (nu + ny)
     if ensemble is None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
         fields = _init_one(nz, n1, n2, ny, rng)
     else:
-        S = _check_size("ensemble", ensemble, 1)
+        S = check_size("ensemble", ensemble, 1)
         rngs = [rng] * S if isinstance(rng, np.random.Generator) else \
             (list(rng) if isinstance(rng, (list, tuple)) else [])
         if len(rngs) != S or not all(isinstance(g, np.random.Generator) for g in rngs):
@@ -189,7 +185,7 @@ def _validate(p: MLP) -> None:
         if f.name != "delays" and (not isinstance(getattr(p, f.name), np.ndarray)
                                    or getattr(p, f.name).ndim < 2):
             raise ValueError(f"MLP field {f.name} must be an array with at least 2 axes")
-    _check_size("delays", p.delays, 1)
+    check_size("delays", p.delays, 1)
     if p.W1.shape[-1] % p.delays or p.nu < 1:
         raise ValueError(f"W1 must have delays * (nu + ny) columns with nu >= 1; got "
                          f"{p.W1.shape[-1]} columns for delays={p.delays}, ny={p.ny}")
@@ -214,14 +210,6 @@ def state_size(p: MLP) -> int:
 # One step
 # ---------------------------------------------------------------------------------
 
-def _check_signal(name: str, a: Any, n: int, lead: tuple[int, ...], batch: int | None) -> None:
-    if not isinstance(a, np.ndarray) or a.ndim != len(lead) + 2 or a.shape[:-1] != lead + (n,) \
-            or (batch is not None and a.shape[-1] != batch):
-        want = lead + (n, "batch" if batch is None else batch)
-        got = getattr(a, "shape", type(a).__name__)
-        raise ValueError(f"{name} must have shape {want}, got {got}")
-
-
 class StepCache(NamedTuple):
     """What :func:`step_vjp_signals` and :func:`step_vjp_params` read (all (*lead, ., batch))."""
 
@@ -245,24 +233,6 @@ class StepAux(NamedTuple):
     a3_bar: np.ndarray  # (ny, batch)
 
 
-def _step(p: MLP, q: np.ndarray, r: np.ndarray):
-    """:func:`step` without the parameter validation (rollouts validate once)."""
-    nu, ny, d = p.nu, p.ny, p.delays
-    _check_signal("q", q, state_size(p), p.lead, None)
-    _check_signal("r", r, nu, p.lead, q.shape[-1])
-    z = np.concatenate([r, q], axis=-2)                               # (nz, batch)
-    a1 = p.W1 @ z + p.b1                                               # (n1, batch)
-    h1 = np.maximum(a1, 0.0)
-    a2 = p.W2 @ h1 + p.b2                                              # (n2, batch)
-    h2 = np.maximum(a2, 0.0)
-    out = p.W3 @ h2 + p.b3                                             # (ny, batch)
-    # shift both tap lines: keep r_t .. r_{t-d+2} (the top of z) and out_{t-1} ..
-    # out_{t-d+1} (the top of q's output half); the oldest entry of each falls out
-    q_next = np.concatenate([z[..., :(d - 1) * nu, :], out,
-                             q[..., (d - 1) * nu:(d - 1) * nu + (d - 1) * ny, :]], axis=-2)
-    return q_next, out, StepCache(p, z, a1, h1, a2, h2)
-
-
 def step(p: MLP, q: np.ndarray, r: np.ndarray):
     """One delay-line MLP step (spec Sec. 7): network on z = [r; q], then the shift.
 
@@ -279,7 +249,20 @@ def step(p: MLP, q: np.ndarray, r: np.ndarray):
     cache : StepCache
     """
     _validate(p)
-    return _step(p, q, r)
+    nu, ny, d = p.nu, p.ny, p.delays
+    check_signal("q", q, state_size(p), p.lead, None)
+    check_signal("r", r, nu, p.lead, q.shape[-1])
+    z = np.concatenate([r, q], axis=-2)                               # (nz, batch)
+    a1 = p.W1 @ z + p.b1                                               # (n1, batch)
+    h1 = np.maximum(a1, 0.0)
+    a2 = p.W2 @ h1 + p.b2                                              # (n2, batch)
+    h2 = np.maximum(a2, 0.0)
+    out = p.W3 @ h2 + p.b3                                             # (ny, batch)
+    # shift both tap lines: keep r_t .. r_{t-d+2} (the top of z) and out_{t-1} ..
+    # out_{t-d+1} (the top of q's output half); the oldest entry of each falls out
+    q_next = np.concatenate([z[..., :(d - 1) * nu, :], out,
+                             q[..., (d - 1) * nu:(d - 1) * nu + (d - 1) * ny, :]], axis=-2)
+    return q_next, out, StepCache(p, z, a1, h1, a2, h2)
 
 
 def step_vjp_signals(q_next_bar: np.ndarray | None, out_bar: np.ndarray | None,
@@ -378,81 +361,3 @@ def step_vjp(q_next_bar: np.ndarray | None, out_bar: np.ndarray | None, cache: S
     """
     q_bar, r_bar, aux = step_vjp_signals(q_next_bar, out_bar, cache)
     return step_vjp_params([cache], [aux]), q_bar, r_bar
-
-
-# ---------------------------------------------------------------------------------
-# Rollouts
-# ---------------------------------------------------------------------------------
-
-class RolloutCache(NamedTuple):
-    p: MLP
-    steps: list
-
-
-def rollout(p: MLP, q0: np.ndarray, R: np.ndarray):
-    """Run the MLP over an input sequence (q0 = 0 starts with empty delay lines).
-
-    Parameters
-    ----------
-    q0 : (*lead, nq, batch) initial delay line
-    R : (T, *lead, nu, batch) inputs r_0 .. r_{T-1}
-
-    Returns
-    -------
-    Q : (T + 1, *lead, nq, batch) delay lines q_0 .. q_T
-    OUT : (T, *lead, ny, batch) outputs out_0 .. out_{T-1}
-    cache : RolloutCache
-    """
-    _validate(p)
-    _check_signal("q0", q0, state_size(p), p.lead, None)
-    if not isinstance(R, np.ndarray) or R.ndim != q0.ndim + 1:
-        raise ValueError(f"R must have shape (T, *lead, nu={p.nu}, batch), got "
-                         f"{getattr(R, 'shape', type(R).__name__)}")
-    horizon = R.shape[0]
-    Q = np.empty((horizon + 1,) + q0.shape)
-    OUT = np.empty((horizon,) + p.lead + (p.ny, q0.shape[-1]))
-    Q[0] = q0
-    steps = []
-    for t in range(horizon):
-        Q[t + 1], OUT[t], c = _step(p, Q[t], R[t])
-        steps.append(c)
-    return Q, OUT, RolloutCache(p, steps)
-
-
-def rollout_vjp(Q_bar: np.ndarray | None, OUT_bar: np.ndarray | None, cache: RolloutCache):
-    """Backpropagation through time for :func:`rollout`.
-
-    Adjoint recursion, with lambda_t the cotangent of q_t:
-
-        lambda_T = Q_bar_T,
-        (lambda_t', R_bar_t, aux_t) = step_vjp_signals(lambda_{t+1}, OUT_bar_t, cache_t),
-        lambda_t = lambda_t' + Q_bar_t,                      t = T-1, ..., 0,
-
-    then p_bar = step_vjp_params(caches, auxes), one product per parameter over all
-    steps. Either cotangent may be None (zero).
-
-    Parameters
-    ----------
-    Q_bar : (T + 1, *lead, nq, batch) or None
-    OUT_bar : (T, *lead, ny, batch) or None
-
-    Returns
-    -------
-    p_bar : MLP, q0_bar : (*lead, nq, batch), R_bar : (T, *lead, nu, batch)
-    """
-    p, steps = cache
-    horizon = len(steps)
-    if horizon == 0:
-        raise ValueError("rollout_vjp needs a rollout of at least one step")
-    z0 = steps[0].z
-    lam = np.zeros(z0.shape[:-2] + (state_size(p), z0.shape[-1]))
-    if Q_bar is not None:
-        lam = lam + Q_bar[horizon]
-    R_bar = np.empty((horizon,) + z0.shape[:-2] + (p.nu, z0.shape[-1]))
-    auxes: list = [None] * horizon
-    for t in reversed(range(horizon)):
-        lam, R_bar[t], auxes[t] = step_vjp_signals(
-            lam, None if OUT_bar is None else OUT_bar[t], steps[t])
-        if Q_bar is not None:
-            lam = lam + Q_bar[t]
-    return step_vjp_params(steps, auxes), lam, R_bar

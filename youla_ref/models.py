@@ -13,11 +13,17 @@ function                                        meaning
 ``theta_bar = prepare_vjp(m_bar, cache)``       its adjoint
 ``sizes(m) -> (n_in, n_state, n_out)``          dimensions of r, q and the output
 ``q_next, out, c = step(m, q, r)``              one step; q (*lead, nq, B), r (*lead, n_in, B)
-``q_bar, r_bar, aux = step_vjp_signals(q_next_bar, out_bar, c)``
-                                                signal cotangents of one step
+``q_bar, r_bar, aux = step_vjp_signals(c, q_next_bar, out_bar)``
+                                                signal cotangents of one step (dispatched
+                                                on the step cache c)
 ``m_bar = params_vjp(m, caches, auxes, q_next_bars, out_bars)``
                                                 parameter cotangents summed over a window
                                                 (one matrix product per parameter)
+``Q, OUT, cache = rollout(m, q0, R)``           T steps of ``step``, one loop for every
+                                                model kind
+``m_bar, q0_bar, R_bar = rollout_vjp(Q_bar, OUT_bar, cache)``
+                                                its BPTT: ``step_vjp_signals`` backwards
+                                                in time, then one ``params_vjp``
 =============================================== =========================================
 """
 from __future__ import annotations
@@ -33,7 +39,8 @@ from . import lstm, mlp, ren
 from .tree import static
 
 __all__ = ["StaticMap", "zero_map", "prepare", "prepare_vjp", "sizes", "step",
-           "step_vjp_signals", "params_vjp", "zero_output", "ensemble_size"]
+           "step_vjp_signals", "params_vjp", "RolloutCache", "rollout", "rollout_vjp",
+           "zero_output", "ensemble_size"]
 
 
 # ---------------------------------------------------------------------------------
@@ -240,6 +247,109 @@ def _(m: lstm.LSTM, caches, auxes, q_next_bars, out_bars):
 @params_vjp.register
 def _(m: mlp.MLP, caches, auxes, q_next_bars, out_bars):
     return mlp.step_vjp_params(caches, auxes)
+
+
+# ---------------------------------------------------------------------------------
+# Rollout / rollout_vjp, written once for every model
+# ---------------------------------------------------------------------------------
+
+class RolloutCache(NamedTuple):
+    """What :func:`rollout_vjp` reads."""
+
+    m: Any              # the evaluable model
+    steps: list         # step caches cache_0 .. cache_{T-1}, from :func:`step`
+    q_shape: tuple      # (*lead, nq, batch), the shape of every state q_t
+
+
+def rollout(m: Any, q0: np.ndarray, R: np.ndarray):
+    """Run a model over an input sequence: q_{t+1}, out_t = step(m, q_t, r_t).
+
+    Built only on :func:`sizes` and :func:`step`, so one loop serves the REN
+    (ExplicitREN or ren.PreparedREN), the LSTM, the MLP and static maps. Each step
+    validates the parameters and the signal shapes of its model (as in the closed loop).
+
+    Parameters
+    ----------
+    m : evaluable model (from :func:`prepare`), leading ensemble axes ``lead``
+    q0 : (*lead, nq, batch) initial state, nq = sizes(m)[1]
+    R : (T, *lead, n_in, batch) inputs r_0 .. r_{T-1}
+
+    Returns
+    -------
+    Q : (T + 1, *lead, nq, batch) states q_0 .. q_T
+    OUT : (T, *lead, n_out, batch) outputs out_0 .. out_{T-1}
+    cache : RolloutCache
+    """
+    n_in, nq, n_out = sizes(m)
+    if not isinstance(q0, np.ndarray) or q0.ndim < 2 or q0.shape[-2] != nq:
+        raise ValueError(f"q0 must have shape (*lead, {nq}, batch), got "
+                         f"{getattr(q0, 'shape', type(q0).__name__)}")
+    lead, batch = q0.shape[:-2], q0.shape[-1]
+    if not isinstance(R, np.ndarray) or R.ndim != q0.ndim + 1 \
+            or R.shape[1:] != lead + (n_in, batch):
+        raise ValueError(f"R must have shape (T, *{lead}, {n_in}, {batch}), got "
+                         f"{getattr(R, 'shape', type(R).__name__)}")
+    horizon = R.shape[0]
+    Q = np.empty((horizon + 1,) + q0.shape)
+    OUT = np.empty((horizon,) + lead + (n_out, batch))
+    Q[0] = q0
+    steps = []
+    for t in range(horizon):
+        Q[t + 1], OUT[t], c = step(m, Q[t], R[t])
+        steps.append(c)
+    return Q, OUT, RolloutCache(m, steps, q0.shape)
+
+
+def rollout_vjp(Q_bar: np.ndarray | None, OUT_bar: np.ndarray | None, cache: RolloutCache):
+    """Backpropagation through time for :func:`rollout`.
+
+    Adjoint recursion, with lambda_t the cotangent of q_t and the signal part of the
+    step adjoint (:func:`step_vjp_signals`):
+
+        lambda_T = Q_bar_T,
+        (lambda_t', R_bar_t, aux_t) = step_vjp_signals(cache_t, lambda_{t+1}, OUT_bar_t),
+        lambda_t = lambda_t' + Q_bar_t,                      t = T-1, ..., 0,
+
+    then the parameter cotangents, summed over the window in one product per parameter:
+    m_bar = params_vjp(m, cache_{0..T-1}, aux_{0..T-1}, lambda_{1..T}, OUT_bar_{0..T-1}).
+    Either cotangent may be None (zero).
+
+    Parameters
+    ----------
+    Q_bar : (T + 1, *lead, nq, batch) or None
+    OUT_bar : (T, *lead, n_out, batch) or None
+    cache : RolloutCache
+
+    Returns
+    -------
+    m_bar : cotangent of m, same type as m (an ExplicitREN for a ren.PreparedREN)
+    q0_bar : (*lead, nq, batch)
+    R_bar : (T, *lead, n_in, batch)
+    """
+    m, steps, q_shape = cache
+    horizon = len(steps)
+    if horizon == 0:
+        raise ValueError("rollout_vjp needs a rollout of at least one step")
+    n_in, _, n_out = sizes(m)
+    lead, batch = q_shape[:-2], q_shape[-1]
+    lam = np.zeros(q_shape)                                            # lambda_T
+    if Q_bar is not None:
+        lam = lam + Q_bar[horizon]
+    R_bar = np.empty((horizon,) + lead + (n_in, batch))
+    auxes: list = [None] * horizon
+    q_next_bars: list = [None] * horizon    # lambda_{t+1}: what step t's adjoint received
+    out_bars: list = [None] * horizon
+    for t in reversed(range(horizon)):
+        q_next_bars[t] = lam
+        out_bars[t] = np.zeros(lead + (n_out, batch)) if OUT_bar is None else OUT_bar[t]
+        lam, R_bar[t], auxes[t] = step_vjp_signals(steps[t], lam, out_bars[t])
+        if Q_bar is not None:
+            # q_t is a rollout output and feeds step t: its cotangents add. Not in
+            # place: a step may return q_next_bar itself as q_bar (a static map does),
+            # and that array is kept in q_next_bars.
+            lam = lam + Q_bar[t]
+    m_bar = params_vjp(m, steps, auxes, q_next_bars, out_bars)
+    return m_bar, lam, R_bar
 
 
 # ---------------------------------------------------------------------------------

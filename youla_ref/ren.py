@@ -46,6 +46,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from . import tree
+from ._checks import check_signal, check_size
 from .tree import static
 
 __all__ = [
@@ -249,18 +250,12 @@ class ExplicitREN:
 # Configuration and initialisation
 # ---------------------------------------------------------------------------------
 
-def _check_size(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _make_config(kind, nu, nx, nv, ny, activation, alpha_bar, eps, polar, d22, ensemble,
                  gamma=None, Q=None, S=None, R=None, cayley_c=-2.0, eps_in="scale"):
-    nu, ny = _check_size("nu", nu, 1), _check_size("ny", ny, 1)
-    nx, nv = _check_size("nx", nx, 0), _check_size("nv", nv, 0)
+    nu, ny = check_size("nu", nu, 1), check_size("ny", ny, 1)
+    nx, nv = check_size("nx", nx, 0), check_size("nv", nv, 0)
     if ensemble is not None:
-        ensemble = _check_size("ensemble", ensemble, 1)
+        ensemble = check_size("ensemble", ensemble, 1)
     if activation not in ACTIVATIONS:
         raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}")
     alpha_bar = float(alpha_bar)
@@ -886,14 +881,6 @@ class StepCache(NamedTuple):
     eq: EquilibriumCache
 
 
-def _check_signal(name: str, a: np.ndarray, n: int, lead: tuple[int, ...], batch: int | None):
-    if not isinstance(a, np.ndarray) or a.ndim != len(lead) + 2 or a.shape[:-1] != lead + (n,) \
-            or (batch is not None and a.shape[-1] != batch):
-        want = lead + (n, "batch" if batch is None else batch)
-        got = getattr(a, "shape", type(a).__name__)
-        raise ValueError(f"{name} must have shape {want}, got {got}")
-
-
 def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray, plan: Substitution | None = None):
     """One REN step (spec Sec. 1.1): b, then w, then x_next, then y.
 
@@ -913,8 +900,8 @@ def step(e: ExplicitREN, x: np.ndarray, u: np.ndarray, plan: Substitution | None
     """
     nu, nx, nv, ny = e.sizes
     lead = e.A.shape[:-2]
-    _check_signal("x", x, nx, lead, None)
-    _check_signal("u", u, nu, lead, x.shape[-1])
+    check_signal("x", x, nx, lead, None)
+    check_signal("u", u, nu, lead, x.shape[-1])
     b = e.C1 @ x + e.D12 @ u + e.bv                                     # (nv, batch)
     w, eq = equilibrium(e.D11, b, e.activation, plan)                  # (nv, batch)
     x_next = e.A @ x + e.B1 @ w + e.B2 @ u + e.bx                      # (nx, batch)
