@@ -88,7 +88,46 @@ def main() -> None:
         {"D": D_bar, "b": b_bar}, {"D": D11, "b": bias})
     worst = max(worst, err)
     print(f"equilibrium layer (nv=12, tanh), entrywise: {err:.2e}")
-    print(f"worst relative error: {worst:.2e}")
+    print(f"worst relative error (REN): {worst:.2e}")
+    print()
+    closed_loop_report()
+
+
+def closed_loop_report() -> None:
+    """Window-loss gradients (direct parameters) of every task x architecture the paper
+    trains, at reduced sizes, 3 random directions each (as tests/test_closed_loop.py)."""
+    from youla_ref import closed_loop as cl, models
+    from youla_ref.systems import cartpole, doyle, nonlinear
+
+    small = dict(nx=4, nv=6, nx_linear=5, nh=5, widths=(7, 6), delays=3)
+    cases = []
+    rng = np.random.default_rng(0)
+    theta = ren.ContractingREN.init(2, 4, 6, 1, rng=rng, init="long_memory", zero_output=True)
+    cases.append(("nonlinear", "Youla-REN", nonlinear.task(), cl.Policy("youla"), theta,
+                  nonlinear.sample_episode_x0(rng, 6), *nonlinear.sample_window_noise(rng, 6, 25)))
+    for arch in ("youla", "residual"):
+        rng = np.random.default_rng(1)
+        cases.append(("doyle", f"{arch}-REN", doyle.task(), cl.Policy(arch),
+                      doyle.policy_model(rng), doyle.sample_episode_x0(rng, 5),
+                      *doyle.sample_window_noise(rng, 5, 30)))
+    for name in cartpole.ARCHITECTURES:
+        rng = np.random.default_rng(2)
+        policy, theta = cartpole.architecture(name, rng, **small)
+        cases.append(("cartpole", name, cartpole.task(cartpole.masses(6)), policy, theta,
+                      cartpole.sample_episode_x0(rng, 6), *cartpole.sample_window_noise(rng, 6, 25)))
+    print(f"{'task':<10} {'architecture':<14} {'window-loss gradient, worst of 3 directions':>44}")
+    for task_name, arch, task, policy, theta, x0, W, V in cases:
+        r = np.random.default_rng(7)
+        theta = tree.tree_map(lambda a: a + (0.05 if arch == "bb_mlp" else 0.3)
+                              * r.standard_normal(a.shape), theta)
+        m, _ = models.prepare(theta)
+        s0 = cl.initial_state(task, policy, m, x0)
+        _, grad, _ = cl.loss_and_grad(task, policy, theta, s0, W, V)
+        J = lambda th: float(np.sum(cl.loss_and_grad(task, policy, th, s0, W, V)[0]))  # noqa: E731
+        h = 1e-5 if task_name == "doyle" else 1e-6   # Doyle's loss ~1e4: round-off at 1e-6
+        err = max(gradcheck.directional_error(J, grad, theta, np.random.default_rng(k), h=h)[0]
+                  for k in range(3))
+        print(f"{task_name:<10} {arch:<14} {err:>44.2e}")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def _kink_signs(task, policy, theta, state0, W, V):
     return np.concatenate(signs) if signs else np.zeros(0)
 
 
-def _check_window_gradient(task, policy, theta, x0, W, V, seeds=(0, 1, 2)):
+def _check_window_gradient(task, policy, theta, x0, W, V, seeds=(0, 1, 2), h=H):
     m, _ = models.prepare(theta)
     state0 = cl.initial_state(task, policy, m, x0)
     loss, grad, _ = cl.loss_and_grad(task, policy, theta, state0, W, V)
@@ -56,10 +56,10 @@ def _check_window_gradient(task, policy, theta, x0, W, V, seeds=(0, 1, 2)):
         rng = np.random.default_rng(seed)
         v = tree.tree_map(lambda a: rng.standard_normal(a.shape), theta)
         signs = _kink_signs(task, policy, theta, state0, W, V)
-        for s in (H, -H):
+        for s in (h, -h):
             shifted = _kink_signs(task, policy, tree.add(theta, tree.scale(v, s)), state0, W, V)
             assert np.array_equal(signs, shifted), "finite difference crosses a kink"
-        err, a, b = gradcheck.directional_error(J, grad, theta, rng, h=H, direction=v)
+        err, a, b = gradcheck.directional_error(J, grad, theta, rng, h=h, direction=v)
         assert err < TOL, f"relative error {err:.2e} (analytic {a:.8g}, numeric {b:.8g})"
     return loss
 
@@ -81,7 +81,9 @@ def test_doyle(architecture):
     theta = _perturbed(doyle.policy_model(rng), rng, 0.3)
     x0 = doyle.sample_episode_x0(rng, 5)
     W, V = doyle.sample_window_noise(rng, 5, 30)
-    _check_window_gradient(task, cl.Policy(architecture), theta, x0, W, V)
+    # Doyle's loss is ~1e4: at h = 1e-6 central differences carry ~5e-7 relative round-off
+    # (measured: 4.5e-7 at 1e-6, 4.5e-8 at 1e-5, 7.9e-7 at 1e-4), so h = 1e-5 here
+    _check_window_gradient(task, cl.Policy(architecture), theta, x0, W, V, h=1e-5)
 
 
 @pytest.mark.parametrize("name", cartpole.ARCHITECTURES)
