@@ -24,6 +24,7 @@ FIGURES: dict[str, str] = {
     "fig3": "paper_figures.fig03_example1",
     "fig7": "paper_figures.fig07_nonlinear",
     "fig8": "paper_figures.fig08_doyle",
+    "tables": "paper_figures.tables",
 }
 
 from paper_figures.common import DEFAULT_OUT  # noqa: E402
