@@ -21,7 +21,12 @@ from pathlib import Path
 # name -> module with run(scale, out_dir, plot_only) -> list[Path].
 # A new figure or table is one line here, in paper order.
 FIGURES: dict[str, str] = {
+    "fig1": "paper_figures.fig01_architectures",
+    "fig2": "paper_figures.fig02_youla",
     "fig3": "paper_figures.fig03_example1",
+    "fig4": "paper_figures.fig04_loopshaping",
+    "fig5": "paper_figures.fig05_converse",
+    "fig6": "paper_figures.fig06_sets",
     "fig7": "paper_figures.fig07_nonlinear",
     "fig8": "paper_figures.fig08_doyle",
     "tables": "paper_figures.tables",
