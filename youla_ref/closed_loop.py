@@ -184,12 +184,15 @@ def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
     -------
     state_bar : LoopState
     model_terms : (q_next_bar, out_bar, aux) for :func:`models.params_vjp`
+    noise_bars : (w_bar (*lead, nw, B), v_bar (*lead, ny, B)), the cotangents of this
+        step's noise (used by the gain attacks of :mod:`youla_ref.analysis`)
     """
     arch = policy.architecture
     ny = task.plant.C.shape[0]
     W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, models.sizes(m)[2])
     # 9 x+ = f(x, u) + Bw w
     x_bar, u_bar = task.plant.step_vjp(state_next_bar.x, cache.plant)
+    w_bar = _noise_vjp(task.plant, state_next_bar.x)
     # 8 g = cost(x, u): x and u also feed the plant, cotangents add
     x_bar_c, u_bar_c = task.cost.stage_vjp(g_bar, cache.cost)
     x_bar = x_bar + x_bar_c
@@ -217,10 +220,17 @@ def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
         xhat_bar = xhat_bar - T(task.observer.C) @ e_bar
     else:
         y_bar = y_bar + e_bar
-    # 1 y = C x + v
+    # 1 y = C x + v: the measurement cotangent is also v's
     x_bar = x_bar + T(task.plant.C) @ y_bar
     state_bar = LoopState(x=x_bar, xhat=xhat_bar, s2=s2_bar, q=q_bar, s1=s1_bar)
-    return state_bar, (state_next_bar.q, out_bar, aux)
+    return state_bar, (state_next_bar.q, out_bar, aux), (w_bar, y_bar)
+
+
+def _noise_vjp(plant: Any, x_next_bar: np.ndarray) -> np.ndarray:
+    """w_bar of x+ = f(x, u) + Bw w: Bw^T x_next_bar for plants that expose ``Bw``; plants
+    without one add w to the state directly (paper eq. eqn:system), so w_bar = x_next_bar."""
+    Bw = getattr(plant, "Bw", None)
+    return x_next_bar if Bw is None else T(Bw) @ x_next_bar
 
 
 class RolloutCache(NamedTuple):
@@ -282,7 +292,7 @@ def rollout_vjp(G_bar: np.ndarray, cache: RolloutCache, state_T_bar: LoopState |
     lam = state_T_bar if state_T_bar is not None else tree.zeros_like(_state_like(cache))
     terms = [None] * len(steps)
     for t in reversed(range(len(steps))):
-        lam, terms[t] = step_vjp(task, policy, m, lam, G_bar[t], steps[t])
+        lam, terms[t], _ = step_vjp(task, policy, m, lam, G_bar[t], steps[t])
     q_next_bars, out_bars, auxes = zip(*terms)
     m_bar = models.params_vjp(m, [c.model for c in steps], list(auxes), list(q_next_bars),
                               list(out_bars))

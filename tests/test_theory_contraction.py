@@ -1,0 +1,377 @@
+"""The paper's stability theory as properties: contraction and Lipschitz/finite gains.
+
+Each test asserts a bound computed from certificates (REN LMI certificates, Lyapunov
+metrics, H-infinity norms) on random systems from :mod:`youla_ref.random_systems`,
+measured with :mod:`youla_ref.analysis` (trajectory distances, gradient attacks that
+use our own closed-loop adjoint). Property tests print (``-s``) and record
+(``record_property``) the number of random systems and the worst ratio measured / bound
+(<= 1 passes; the margin is 1 - ratio). ``-m slow`` runs the same properties on many
+more systems.
+
+Map of the theory tests (this module, ``test_theory_dtube.py``, ``test_theory_lti.py``)
+to the paper (main.tex, proofs.tex) and to the rows of Table 1 (``tab:youla-theory``):
+row 1 = LTI, partially observed, incremental (Sec. IV-A); row 2 = nonlinear, state
+feedback, incremental (Sec. IV-B); row 3 = nonlinear, partially observed, finite gain
+(Sec. IV-C); row 8 = nonlinear, partially observed, incremental (this paper, Secs. V-VI).
+Rows 4-7 are other authors' settings and are not exercised.
+
+Module: C = this one, D = ``test_theory_dtube.py``, L = ``test_theory_lti.py``.
+
+=== ========================================== ============================================ =====
+mod test                                       paper result (LaTeX label)                   row
+=== ========================================== ============================================ =====
+C   test_noise_vjp_central_differences         tool: the adjoint behind the gain attacks    --
+C   test_def1_ren_q_contracts_in_loop          Def 1 ``dfn:contraction`` (for the REN Q)    1
+C   test_thm2_state_feedback_contracts         Thm 2.1 ``thm:youla-state-feedback``         2
+C   test_thm2_thm5_sf_gain_does_not_grow       Thm 2.1; Thm 5 ``thm:youla-decoupled``       2
+C   test_thm3_finite_gain_does_not_grow        Thm 3.1 ``thm:youla-finite-gain``            3
+C   test_example1_limits                       Ex 1 ``ex:counter-example-1``                8
+C   test_example1_incremental_vs_finite_gain   Ex 1 against Thm 3.1 (contrast)              3, 8
+L   test_thm1_lti_closed_loop_contracts        Thm 1.1 ``thm:youla-lti``                    1
+L   test_thm1_thm5_lti_gain_does_not_grow      Thm 1.1; Thm 5 ``thm:youla-decoupled``       1
+L   test_destabilising_q_gain_grows            contrast for the test above                  1
+L   test_prop1_innovations_do_not_depend_on_q  Prop 1 ``prop:innov-system`` (its 3 cases)   1, 2, 8
+L   test_prop1_contrast_coupled_innovations    Ex 1 ``ex:counter-example-1`` (contrast)     8
+D   test_lemma1_additive_disturbance           Lemma 1 ``lem:additive-d`` (proofs.tex)      --
+D   test_observer_error_bound                  eq. ``eqn:obsv-err-bound`` (A2, A3)          1, 8
+D   test_thm4_dtube_across_decades             Thm 4 ``thm:youla-disturbance-tube``; Def 5  8
+                                               ``dfn:dtube``; eq. ``eqn:delta-x-bar``
+D   test_thm4_dtube_example1                   Thm 4 on Ex 1; Ex 1 (d != 0: no vanishing)   8
+D   test_cor1_no_uncertainty_contracts         Cor 1 ``cor:youla-cl``                       8
+=== ========================================== ============================================ =====
+
+Every property test also has a ``_slow`` twin (``-m slow``) that runs it on ten times
+as many random systems.
+
+The converse results (Theorem 6, Corollaries 2-3) and Proposition 2 are tested in
+``test_theory_converse.py``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from youla_ref import analysis, closed_loop, gradcheck, models
+from youla_ref import random_systems as rs
+from youla_ref.systems import example1
+
+POLICY = closed_loop.Policy("youla")
+SEEDS = st.integers(0, 2 ** 31 - 1)
+KINDS = st.sampled_from(["contracting", "lipschitz"])
+FAST, SLOW = 30, 300          # examples per property: default run, -m slow
+FAST_GAIN, SLOW_GAIN = 10, 150  # the gradient-attack properties (about 0.6 s each)
+
+
+class Worst:
+    """Number of systems checked and, per named bound, the worst (largest) ratio
+    measured / bound seen (a ratio <= 1 passes; 1 - ratio is the margin)."""
+
+    def __init__(self):
+        self.n, self.ratios = 0, {}
+
+    def add(self, **ratios: float) -> None:
+        self.n += 1
+        for name, r in ratios.items():
+            self.ratios[name] = max(self.ratios.get(name, -np.inf), float(r))
+
+
+def _run(record_property, build, n_examples: int, label: str) -> Worst:
+    worst = Worst()
+    settings(max_examples=n_examples, deadline=None)(build(worst))()
+    record_property(f"{label}_systems", worst.n)
+    for name, r in worst.ratios.items():
+        record_property(f"{label}_{name}_worst_ratio", r)
+    text = ", ".join(f"{name} {r:.3g}" for name, r in worst.ratios.items())
+    print(f"\n{label}: {worst.n} random systems, worst measured/bound: {text}")
+    return worst
+
+
+def _state(task, m, rng, batch: int, xhat_zero: bool = False) -> closed_loop.LoopState:
+    """Random plant, observer and model states (filters are absent)."""
+    s = closed_loop.initial_state(task, POLICY, m, np.zeros((task.plant.sizes[0], batch)))
+    xhat = np.zeros(s.xhat.shape) if xhat_zero else rng.standard_normal(s.xhat.shape)
+    return closed_loop.LoopState(x=rng.standard_normal(s.x.shape), xhat=xhat, s2=s.s2,
+                                 q=rng.standard_normal(s.q.shape), s1=s.s1)
+
+
+def _noise(task, rng, horizon: int, batch: int):
+    nx, nu, nw, ny = task.plant.sizes
+    return (rng.standard_normal((horizon, nw, batch)),
+            rng.standard_normal((horizon, ny, batch)))
+
+
+SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),   # nx, nu, ny
+                  st.integers(1, 4), st.integers(1, 6))                       # REN nx, nv
+
+
+# ---------------------------------------------------------------------------------
+# The adjoint behind the attacks
+# ---------------------------------------------------------------------------------
+
+@settings(max_examples=3, deadline=None)
+@given(sizes=SIZES, seed=SEEDS, kind=KINDS)
+def test_noise_vjp_central_differences(sizes, seed, kind):
+    """analysis.rollout_noise_vjp: <grad, v> of the pair objective sum ||z^a - z^b||^2
+    against a central difference along a random (W, V) direction (rel. error < 1e-6),
+    and its state cotangent equals closed_loop.rollout_vjp's (to 1e-12)."""
+    nx, nu, ny, nq, nv = sizes
+    rng = np.random.default_rng(seed)
+    po = rs.partially_observed_system(rng, nx, nu, ny)
+    m = models.prepare(rs.random_ren(rng, kind, ny, nu, nq, nv))[0]
+    P, horizon = 2, 8
+    s0 = _state(po.task, m, rng, P)
+    noise = {"W": rng.standard_normal((horizon, nx, 2 * P)),
+             "V": rng.standard_normal((horizon, ny, 2 * P))}
+
+    def objective(d):
+        S_z, cache = analysis.pair_rollout(po.task, POLICY, m, s0, d["W"][..., :P],
+                                           d["V"][..., :P], d["W"][..., P:], d["V"][..., P:])
+        return float(np.sum(S_z)), cache
+
+    _, cache = objective(noise)
+    G_bar = np.ones((horizon, 2 * P))
+    W_bar, V_bar, state0_bar = analysis.rollout_noise_vjp(G_bar, cache)
+    err, _, _ = gradcheck.directional_error(lambda d: objective(d)[0],
+                                            {"W": W_bar, "V": V_bar}, noise, rng, h=1e-6)
+    assert err < 1e-6, err
+    _, lam = closed_loop.rollout_vjp(G_bar, cache)
+    for f in dataclasses.fields(closed_loop.LoopState):
+        a, b = getattr(state0_bar, f.name), getattr(lam, f.name)
+        assert np.max(np.abs(a - b), initial=0.0) <= 1e-12 * max(1.0, np.max(np.abs(b),
+                                                                            initial=0.0))
+
+
+# ---------------------------------------------------------------------------------
+# Definition 1 for the Youla parameter, measured inside the closed loop
+# ---------------------------------------------------------------------------------
+
+def _def1(worst: Worst, horizon: int = 200):
+    @given(sizes=SIZES, seed=SEEDS, kind=KINDS)
+    def prop(sizes, seed, kind):
+        nx, nu, ny, nq, nv = sizes
+        rng = np.random.default_rng(seed)
+        lti = rs.lti_system(rng, nx, nu, ny)
+        p = rs.random_ren(rng, kind, ny, nu, nq, nv, alpha_bar=rng.uniform(0.5, 0.95))
+        qb = analysis.ren_bounds(p)
+        m = models.prepare(p)[0]
+        sa = _state(lti.task, m, rng, 3)
+        # same plant and observer states, different q: ytilde is common (Prop 1), so Q
+        # sees the same input in both loops and Definition 1 applies to its state
+        sb = dataclasses.replace(sa, q=rng.standard_normal(sa.q.shape))
+        W, V = _noise(lti.task, rng, horizon, 3)
+        rec_a, rec_b = analysis.record_pair(lti.task, POLICY, m, sa, sb, W, V, prepared=True)
+        dq = rec_a.q - rec_b.q                                                # (T+1, nq, 3)
+        dist_P = np.sqrt(np.einsum("tib,ij,tjb->tb", dq, qb.P, dq))
+        t = np.arange(horizon + 1)[:, None]
+        floor = 1e-12 * max(1.0, np.max(np.abs(rec_a.q))) * np.sqrt(np.max(np.diag(qb.P)))
+        # in the certificate's metric: |dq_t|_P <= alpha^t |dq_0|_P (beta = 1)
+        # (t = 0 holds with equality, so the ratios are over t >= 1)
+        r_metric = np.max((dist_P / (qb.alpha ** t * dist_P[0] + floor))[1:])
+        # in the Euclidean norm: beta = sqrt(cond P)
+        dist = np.linalg.norm(dq, axis=-2)
+        r_euclid = np.max((dist / (qb.beta * qb.alpha ** t * dist[0] + floor))[1:])
+        assert r_metric <= 1.0 + 1e-9 and r_euclid <= 1.0 + 1e-9, (r_metric, r_euclid)
+        alpha_hat, _ = analysis.contraction_estimate(dist)
+        assert np.all(alpha_hat <= qb.alpha + 1e-9), (alpha_hat, qb.alpha)
+        worst.add(metric=r_metric, euclid=r_euclid, rate=np.max(alpha_hat) / qb.alpha)
+    return prop
+
+
+def test_def1_ren_q_contracts_in_loop(record_property):
+    """Def 1 for random contracting and Lipschitz RENs wired in as the Youla parameter of
+    an LTI loop: from the same (x, xhat) and different q, |dq_t|_P <= alpha^t |dq_0|_P
+    with (P, alpha) from the REN's own LMI certificate (cross-check of the REN tests)."""
+    _run(record_property, _def1, FAST, "def1")
+
+
+@pytest.mark.slow
+def test_def1_ren_q_contracts_in_loop_slow(record_property):
+    _run(record_property, _def1, SLOW, "def1")
+
+
+# ---------------------------------------------------------------------------------
+# Theorem 2, part 1: state feedback
+# ---------------------------------------------------------------------------------
+
+SF_SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 4),
+                     st.integers(1, 6))                                       # nx, nu, nq, nv
+
+
+def _thm2_contraction(worst: Worst, horizon: int = 300):
+    @given(sizes=SF_SIZES, seed=SEEDS, kind=KINDS)
+    def prop(sizes, seed, kind):
+        nx, nu, nq, nv = sizes
+        rng = np.random.default_rng(seed)
+        sf = rs.state_feedback_system(rng, nx, nu)
+        p = rs.random_ren(rng, kind, nx, nu, nq, nv, gamma=2.0,
+                          alpha_bar=rng.uniform(0.5, 0.95))
+        cert = sf.contraction_certificate(analysis.ren_bounds(p))
+        m = models.prepare(p)[0]
+        # xhat_0 = 0: the paper's convention f(x_{-1}, .) := 0, w_{-1} := x_0
+        sa, sb = _state(sf.task, m, rng, 3, xhat_zero=True), _state(sf.task, m, rng, 3,
+                                                                     xhat_zero=True)
+        W, _ = _noise(sf.task, rng, horizon, 3)
+        V = np.zeros((horizon, nx, 3))                       # perfect state measurement
+        rec_a, rec_b = analysis.record_pair(sf.task, POLICY, m, sa, sb, W, V, prepared=True)
+        dist = np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)
+        t = np.arange(horizon)[:, None]
+        floor = 1e-12 * max(1.0, np.max(np.abs(rec_a.chi)))
+        # |dchi_t| <= beta rho^(t-1) |dchi_1| for t >= 1 (ytilde common from t = 1)
+        ratio = np.max((dist[1:] / (cert.beta * cert.rho ** t * dist[1] + floor))[1:])
+        assert ratio <= 1.0, (ratio, cert)
+        alpha_hat, _ = analysis.contraction_estimate(dist[1:])
+        assert np.all(alpha_hat <= cert.rho), (alpha_hat, cert.rho)
+        worst.add(envelope=ratio, rate=np.max(alpha_hat) / cert.rho)
+    return prop
+
+
+def test_thm2_state_feedback_contracts(record_property):
+    """Thm 2.1: nonlinear plant, y = x, contracting base loop, contracting REN Q: the
+    closed loop contracts (certified cascade (q, x), rate rho), and alpha_hat <= rho."""
+    _run(record_property, _thm2_contraction, FAST, "thm2_contraction")
+
+
+@pytest.mark.slow
+def test_thm2_state_feedback_contracts_slow(record_property):
+    _run(record_property, _thm2_contraction, SLOW, "thm2_contraction")
+
+
+def _attack(task, m, rng, horizon, state0, pairs=3, iterations=20, scale_b=0.5,
+            zero_v=False, zero_b=False, **kw):
+    """Best ratio found by analysis.gain_attack from random starting inputs."""
+    Wa, Va = _noise(task, rng, horizon, pairs)
+    Wb, Vb = _noise(task, rng, horizon, pairs)
+    Wb, Vb = (0 * Wb, 0 * Vb) if zero_b else (Wa + scale_b * Wb, Va + scale_b * Vb)
+    if zero_v:
+        Va, Vb = 0 * Va, 0 * Vb
+    res = analysis.gain_attack(task, POLICY, m, state0, Wa, Va, Wb, Vb,
+                               iterations=iterations, prepared=True, attack_v=not zero_v,
+                               fix_b=zero_b, **kw)
+    return float(np.max(res.gain))
+
+
+def _thm2_gain(worst: Worst, horizon: int = 25):
+    @given(sizes=SF_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]))
+    def prop(sizes, seed, gamma):
+        nx, nu, nq, nv = sizes
+        rng = np.random.default_rng(seed)
+        sf = rs.state_feedback_system(rng, nx, nu)
+        p = rs.random_ren(rng, "lipschitz", nx, nu, nq, nv, gamma=gamma)
+        bound = sf.lipschitz_bound(analysis.ren_bounds(p).gamma)
+        m = models.prepare(p)[0]
+        gains = [_attack(sf.task, m, rng, T, _state(sf.task, m, rng, 3, xhat_zero=True),
+                         zero_v=True) for T in (horizon, 4 * horizon)]
+        assert max(gains) <= bound, (gains, bound)
+        worst.add(gain_T=gains[0] / bound, gain_4T=gains[1] / bound,
+                  growth_4T_over_T=gains[1] / gains[0])
+    return prop
+
+
+def test_thm2_thm5_sf_gain_does_not_grow(record_property):
+    """Thm 2.1 / Thm 5: w -> z = [x; u] is Lipschitz with the horizon-free bound
+    |[I; -K]| sigma_b (|B| gamma_Q + 1) + gamma_Q (ytilde_t = w_{t-1}, base loop
+    contracting with sigma_b = beta_b / (1 - alpha_b)); the attack at T and 4T stays
+    below it."""
+    _run(record_property, _thm2_gain, FAST_GAIN, "thm2_gain")
+
+
+@pytest.mark.slow
+def test_thm2_thm5_sf_gain_does_not_grow_slow(record_property):
+    _run(record_property, _thm2_gain, SLOW_GAIN, "thm2_gain")
+
+
+# ---------------------------------------------------------------------------------
+# Theorem 3, part 1: finite gain for partially observed nonlinear plants
+# ---------------------------------------------------------------------------------
+
+def _thm3(worst: Worst, horizon: int = 25):
+    @given(sizes=SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]))
+    def prop(sizes, seed, gamma):
+        nx, nu, ny, nq, nv = sizes
+        rng = np.random.default_rng(seed)
+        po = rs.partially_observed_system(rng, nx, nu, ny)
+        p = rs.random_ren(rng, "lipschitz", ny, nu, nq, nv, gamma=gamma, biases=False)
+        bound = po.finite_gain_bound(analysis.ren_bounds(p).gamma)
+        m = models.prepare(p)[0]
+        rest = closed_loop.initial_state(po.task, POLICY, m, np.zeros((nx, 3)))   # origin
+        gains = [_attack(po.task, m, rng, T, rest, zero_b=True) for T in (horizon, 4 * horizon)]
+        assert max(gains) <= bound, (gains, bound)
+        worst.add(gain_T=gains[0] / bound, gain_4T=gains[1] / bound,
+                  growth_4T_over_T=gains[1] / gains[0])
+    return prop
+
+
+def test_thm3_finite_gain_does_not_grow(record_property):
+    """Thm 3.1: with a finite-gain Q (a gamma-REN without biases, Q(0) = 0) the closed
+    loop of a random plant meeting A1-A4 has ||z||_T <= gamma_fg ||d||_T from the origin,
+    gamma_fg from the observer and base-loop certificates (proof of Thm 4, l2 form); the
+    attack (d^b = 0) at T and 4T stays below it."""
+    _run(record_property, _thm3, FAST_GAIN, "thm3")
+
+
+@pytest.mark.slow
+def test_thm3_finite_gain_does_not_grow_slow(record_property):
+    _run(record_property, _thm3, SLOW_GAIN, "thm3")
+
+
+# ---------------------------------------------------------------------------------
+# Example 1
+# ---------------------------------------------------------------------------------
+
+CYCLE_A = np.array([309.0, -45.0, -457.0]) / 49.0    # w = 2, from (x0, xhat0) = (-1, 0)
+FIXED_B = (-13.0 / 9.0, -25.0 / 9.0)                 # w = 2, from (0, -1): (x, xhat)
+
+
+def _example1_distance(w: float, n_samples: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    tr = example1.simulate(w, n_samples=n_samples)
+    chi = np.concatenate([tr.x, tr.xhat], axis=1)                 # (T + 1, 2, 2)
+    return np.linalg.norm(chi[..., 0] - chi[..., 1], axis=-1), tr.x[:, 0, :]
+
+
+def test_example1_limits():
+    """Ex 1: with w = 2 the two initial conditions of Fig 3 reach different limits (the
+    period-3 cycle (309, -45, -457)/49 and the fixed point x = -13/9), so the distance
+    does not decay (alpha_hat >= 0.999): not contracting. With w = 0 they converge
+    (alpha_hat < 1, distance < 1e-9 after 200 steps)."""
+    dist2, x2 = _example1_distance(2.0)
+    alpha2, _ = analysis.contraction_estimate(dist2)
+    assert alpha2 >= 0.999 and dist2[-1] > 1.0, (alpha2, dist2[-1])
+    assert any(np.allclose(x2[-3:, 0], np.roll(CYCLE_A, k), atol=1e-9) for k in range(3))
+    assert abs(x2[-1, 1] - FIXED_B[0]) < 1e-9
+    dist0, _ = _example1_distance(0.0)
+    alpha0, _ = analysis.contraction_estimate(dist0)
+    assert alpha0 < 1.0 and dist0[-1] < 1e-9, (alpha0, dist0[-1])
+
+
+def test_example1_incremental_vs_finite_gain():
+    """Ex 1 against Thm 3.1. Finite gain: from the origin ||z||_T <= 47 ||d||_T (observer
+    alpha_o = 1/2, beta_o = 1, gamma_o = 0, gamma_h = 1, so ||ytilde|| <= 3||d||; Q is
+    5-Lipschitz with Q(0) = 0, ||utilde|| <= 15||d||; the base loop x+ = |x|/2 + utilde + w
+    gives ||x|| <= 2(15 + 1)||d|| = 32||d||; 32 + 15 = 47), and the attack at T and 4T
+    stays below it. Incremental gain: from equal states (-1, 0), w^a = 2 and w^b = 2
+    except w^b_0 = 0.2 lands on the other phase of the period-3 cycle, so ||dz||_T grows
+    like sqrt(T) for a fixed ||dd||: the ratio grows by >= 1.8 from T to 4T (it would be
+    at most constant for a Lipschitz loop)."""
+    task = example1.task()
+    Q = example1.youla_map()
+    one = np.ones((1, 1))
+    start = closed_loop.LoopState(x=-one, xhat=0 * one, s2=np.zeros((0, 1)),
+                                  q=np.zeros((0, 1)), s1=np.zeros((0, 1)))
+    incremental = []
+    for horizon in (50, 200):
+        Wa = np.full((horizon, 1, 1), 2.0)
+        Wb = Wa.copy()
+        Wb[0] = 0.2
+        Z = np.zeros_like(Wa)
+        incremental.append(float(analysis.incremental_gain(task, POLICY, Q, start, Wa, Z,
+                                                           Wb, Z, prepared=True)[0]))
+    assert incremental[1] >= 1.8 * incremental[0], incremental
+    rng = np.random.default_rng(0)
+    rest = closed_loop.LoopState(*(np.zeros((n, 4)) for n in (1, 1, 0, 0, 0)))
+    finite = [_attack(task, Q, rng, T, rest, pairs=4, zero_b=True) for T in (50, 200)]
+    print(f"\nExample 1: incremental gain {incremental}, finite gain {finite} (bound 47)")
+    assert max(finite) <= 47.0

@@ -1,0 +1,925 @@
+"""Converse results and the frequency-weighted small gain, as property tests.
+
+Theorem 6 (``thm:partial-converse``) with Corollaries 2-3 (``cor:partial-conv-special-cases``,
+``cor:partial-conv-certainty-equivalence``) exercise :mod:`youla_ref.converse`;
+Proposition 2 (``prop:iqc``) runs on the cart-pole of spec Secs. 4.2-4.4.
+
+============================================== ============================== ===========
+test                                           paper result                   Table 1 row
+============================================== ============================== ===========
+test_thm6_lti_controller_reproduced            Thm 6 / Cor 3 with f linear,   1 (LTI, PO)
+                                               i.e. Thm 1.2 (converse)
+test_cor2_full_state_controller_reproduced     Cor 2 = Thm 2.2 (converse),    2 (NL, SF)
+                                               innovations eq. (state-
+                                               feedback-innovations)
+test_cor3_certainty_equivalence_reproduced     Cor 3, Thm 6                   8 (NL, PO)
+test_qk_contracting                            Thm 6: Q_K contracting         1 and 8
+test_qk_lipschitz                              Thm 6: Q_K Lipschitz           1 and 8
+test_qk_step_vjp_gradcheck                     (trainability of Q_K, R3)      --
+test_prop2_hinf_norm                           Prop 2 hypothesis, spec 4.4    8 (NL, PO)
+test_prop2_linear_small_gain                   Prop 2 / Rmk 2, LTI Qbar       8
+test_prop2_ren_closed_loop_contracting         Prop 2, REN Qbar               8
+============================================== ============================== ===========
+
+Table 1 rows (counted top to bottom, 8 in all): 1 = LTI partially observed
+(Sec. III-A, Wang++2022), 2 = nonlinear state feedback (Sec. III-B, this paper), 8 =
+the last row, nonlinear partially observed with incremental stability (Secs. IV, V,
+this paper; its converse column is the "(check) under Thms 4-6" entry). ``*_slow`` variants (``-m slow``) run many more examples.
+
+Random systems are built here, not in ``youla_ref.random_systems`` (written in
+parallel): ``_lti_system`` (random plant + LQG base + a random stabilising LTI K),
+``_tanh_system`` (x+ = A x + B u + eps_f E tanh(F x), a certainty-equivalence base and
+a certainty-equivalence K with its own observer and u = -K_K xhat_K + eps_k G2 tanh(G1
+xhat_K); with ``eps=None`` the eps are chosen so that a quadratic certificate proves
+Q_K contracting with a computed gain bound), ``_full_state_system`` (y = x). Base
+controllers satisfy A1 (checked by a spectral radius / certificate); without it the
+identity still holds algebraically but round-off grows (converse module docstring). ``_hinf`` is a dense grid on
+python-control's frequency response plus a bounded 1-D refinement (``control.linfnorm``
+needs slycot, which is not installed).
+
+Initial conditions the converse construction requires (converse module docstring):
+Q_K's observer copy starts at the Youla loop's observer state (xhat'_0 = xhat_0, drawn
+at random here) and K's copy at K's own initial state phi_0 (random). Plant x_0 and
+noise are arbitrary. For the full-state case the convention f(x_{-1}, .) := 0 of eq.
+(system-state-feedback) means xhat_0 = 0, so ytilde_0 = x_0 = w_{-1}.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize_scalar
+
+from youla_ref import blocks, converse, gradcheck, lqg, models, ren
+from youla_ref import closed_loop as cl
+from youla_ref.blocks import T
+from youla_ref.systems import cartpole as cp
+
+U_TOL = 1e-10          # |u_Youla - u_K| <= U_TOL max(1, |u_K|)
+GRAD_TOL = 1e-6
+FAST = settings(max_examples=25, deadline=None)
+SLOW = settings(max_examples=200, deadline=None)
+
+seeds = st.integers(0, 2**31 - 1)
+
+
+def _spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+
+
+def _spd(rng, n, floor=0.1):
+    G = rng.standard_normal((n, n))
+    return G @ G.T / n + floor * np.eye(n)
+
+
+# ---------------------------------------------------------------------------------
+# Random systems
+# ---------------------------------------------------------------------------------
+
+class LTISystem(NamedTuple):
+    plant: blocks.LinearPlant
+    observer: blocks.LinearObserver
+    base: blocks.BaseController
+    K: blocks.LinearSS          # the controller to reproduce
+
+
+def _lti_system(seed: int, nx: int, nu: int, ny: int, ky: bool) -> LTISystem:
+    """Random plant (spectral radius 0.5-1.3, possibly unstable), LQG base with random
+    weights (plus a random Ky when ``ky``), and K = a second LQG with random weights
+    whose realisation is randomly perturbed (A_K, B_K, C_K and a feedthrough D_K);
+    the perturbation is halved until the loop K-plant has spectral radius < 0.999."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((nx, nx))
+    A *= rng.uniform(0.5, 1.3) / max(_spectral_radius(A), 1e-3)
+    B = rng.standard_normal((nx, nu))
+    C = rng.standard_normal((ny, nx))
+    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
+    Lb = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
+    Ky = 0.3 * rng.standard_normal((nu, ny)) if ky else np.zeros((nu, ny))
+    # Assumption A1: the base controller u = -K_b xhat + Ky y must stabilise the plant,
+    # i.e. A - B K_b + B Ky C Schur (the other base-loop block is A - L_b C). Beyond the
+    # theory this matters numerically: the round-off mismatch e = xhat - xhat' between
+    # the loop's observer and Q_K's copy obeys e+ = (A - B K_b + B Ky C) e.
+    for _ in range(60):
+        if _spectral_radius(A - B @ Kb + B @ Ky @ C) < 0.999:
+            break
+        Ky = 0.5 * Ky
+    else:
+        Ky = np.zeros((nu, ny))
+    KK = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
+    LK = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
+    # K: phi+ = (A - B K_K - L_K C) phi + L_K y, u = -K_K phi (LQG in predictor form)
+    base_K = [A - B @ KK - LK @ C, LK, -KK, np.zeros((nu, ny))]
+    dirs = [rng.standard_normal(M.shape) for M in base_K]
+    scale = 0.3
+    for _ in range(60):
+        AK, BK, CK, DK = (M + scale * d for M, d in zip(base_K, dirs))
+        A_loop = np.block([[A + B @ DK @ C, B @ CK], [BK @ C, AK]])
+        if _spectral_radius(A_loop) < 0.999:
+            break
+        scale /= 2
+    else:
+        AK, BK, CK, DK = base_K
+    return LTISystem(blocks.LinearPlant(A, B, np.eye(nx), C),
+                     blocks.LinearObserver(A, B, C, Lb),
+                     blocks.BaseController(-Kb, Ky), blocks.LinearSS(AK, BK, CK, DK))
+
+
+class TanhPlantCache(NamedTuple):
+    x: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class TanhPlant:
+    """x+ = A x + B u + eps E tanh(F x) + w, y = C x + v (with VJP)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    E: np.ndarray
+    F: np.ndarray
+    eps: float
+
+    @property
+    def sizes(self):
+        return self.A.shape[0], self.B.shape[1], self.A.shape[0], self.C.shape[0]
+
+    def f(self, x, u):
+        return self.A @ x + self.B @ u + self.eps * self.E @ np.tanh(self.F @ x)
+
+    def f_vjp(self, x_next_bar, x):
+        s = 1.0 - np.tanh(self.F @ x) ** 2
+        x_bar = T(self.A) @ x_next_bar + self.eps * T(self.F) @ (s * (T(self.E) @ x_next_bar))
+        return x_bar, T(self.B) @ x_next_bar
+
+    def step(self, x, u, w):
+        return self.f(x, u) + w, TanhPlantCache(x)
+
+    def step_vjp(self, x_next_bar, cache):
+        return self.f_vjp(x_next_bar, cache.x)
+
+
+class TanhObserverCache(NamedTuple):
+    xhat: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class TanhObserver:
+    """Certainty-equivalence observer xhat+ = f(xhat, u) + L (y - C xhat)
+    (eq. observer-linear-innovations), f the plant's noise-free map."""
+
+    plant: TanhPlant
+    L: np.ndarray
+
+    @property
+    def C(self):
+        return self.plant.C
+
+    @property
+    def nx(self):
+        return self.plant.A.shape[0]
+
+    def step(self, xhat, y, u):
+        return self.plant.f(xhat, u) + self.L @ (y - self.C @ xhat), TanhObserverCache(xhat)
+
+    def step_vjp(self, xhat_next_bar, cache):
+        y_bar = T(self.L) @ xhat_next_bar
+        xhat_bar, u_bar = self.plant.f_vjp(xhat_next_bar, cache.xhat)
+        return xhat_bar - T(self.C) @ y_bar, y_bar, u_bar
+
+
+class TanhSystem(NamedTuple):
+    plant: TanhPlant
+    observer: TanhObserver
+    base: blocks.BaseController
+    controller: converse.Controller
+    rho: float                  # certified contraction rate of Q_K (nan if uncertified)
+    P: np.ndarray               # its metric, |dq|_P = sqrt(dq^T P dq)
+    gamma: float                # certified incremental l2 gain of Q_K (nan if uncertified)
+
+
+def _tanh_system(seed: int, nx: int, nu: int, ny: int, eps: float | None) -> TanhSystem:
+    """Nonlinear partially observed plant with certainty-equivalence base and K (Cor 3).
+
+    K: xhat_K+ = f(xhat_K, u) + L_K (y - C xhat_K), u = k(xhat_K) = -K_K xhat_K +
+    eps_k G2 tanh(G1 xhat_K), with weights and gains drawn independently of the base.
+    With a number ``eps``: eps_k = eps and eps_f = min(eps, cap) (cap in the body).
+
+    Certificate (``eps=None``): Q_K's state map z = [xhat'; phi] has Jacobian M + Delta
+    with M = [[A, -B K_K], [L_K C, A - B K_K - L_K C]] (Schur by separation) and
+    ||Delta||_2 <= delta = sqrt(a^2 + b^2 + (a + b)^2), a = eps_f ||E|| ||F||,
+    b = eps_k ||B G2|| ||G1|| (tanh' in [0, 1]). With P solving
+    (M/r0)^T P (M/r0) - P = -I, r0 = (sr(M) + 1)/2, ||M||_P <= r0 sqrt(1 - 1/lmax(P))
+    and ||Delta||_P <= sqrt(cond P) delta, so by the mean-value theorem
+    |dz_{t+1}|_P <= rho |dz_t|_P with rho = ||M||_P + sqrt(cond P) delta. eps_f, eps_k
+    are set so that sqrt(cond P) delta = (1 - ||M||_P)/2. Inputs enter as [L_b; L_K] r
+    and utilde = k(phi) + K_b xhat', so the l2 gain from r-pairs to utilde-pairs with
+    the same initial state is <= c g/(1 - rho) (Young's inequality), with
+    g = ||P^1/2 [L_b; L_K]|| and c = ||[K_b, -K_K] P^-1/2|| + eps_k ||G2|| ||G1|| /
+    sqrt(lmin P).
+    """
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((nx, nx))
+    A *= rng.uniform(0.5, 1.2) / max(_spectral_radius(A), 1e-3)
+    B = rng.standard_normal((nx, nu))
+    C = rng.standard_normal((ny, nx))
+    E = rng.standard_normal((nx, nx))
+    F = rng.standard_normal((nx, nx))
+    E /= np.linalg.norm(E, 2)
+    F /= np.linalg.norm(F, 2)
+    nh = 2
+    G1 = rng.standard_normal((nh, nx))
+    G2 = rng.standard_normal((nu, nh))
+    G1 /= np.linalg.norm(G1, 2)
+    G2 /= np.linalg.norm(G2, 2)
+    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
+    Lb = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
+    KK = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
+    LK = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
+
+    rho, P, gamma = np.nan, np.eye(2 * nx), np.nan
+    if eps is None:
+        M = np.block([[A, -B @ KK], [LK @ C, A - B @ KK - LK @ C]])
+        r0 = 0.5 * (_spectral_radius(M) + 1.0)
+        P = scipy.linalg.solve_discrete_lyapunov((M / r0).T, np.eye(2 * nx))
+        P = 0.5 * (P + P.T)
+        lam = np.linalg.eigvalsh(P)
+        M_P = r0 * np.sqrt(1.0 - 1.0 / lam[-1])
+        root_cond = np.sqrt(lam[-1] / lam[0])
+        delta = 0.5 * (1.0 - M_P) / root_cond
+        a = b = delta / np.sqrt(6.0)            # delta = sqrt(a^2 + b^2 + (a+b)^2)
+        eps_f = a                                # ||E|| = ||F|| = 1
+        eps_k = b / (np.linalg.norm(B @ G2, 2))  # ||G1|| = 1
+        rho = M_P + root_cond * delta
+        Gr = np.vstack([Lb, LK])
+        g = np.sqrt(np.linalg.eigvalsh(Gr.T @ P @ Gr)[-1])
+        H = np.hstack([Kb, -KK])
+        c = np.sqrt(np.linalg.eigvalsh(H @ np.linalg.solve(P, H.T))[-1]) \
+            + eps_k / np.sqrt(lam[0])
+        gamma = c * g / (1.0 - rho)
+    else:
+        # K's nonlinearity eps_k = eps is free. The plant's is capped so that the model
+        # under the base feedback, x+ = f(x, -K_b x), is certifiably contracting (the
+        # part of assumption A1 that keeps the round-off mismatch between the loop's
+        # observer and Q_K's copy from growing; see the converse module docstring).
+        Mb = A - B @ Kb
+        r0 = 0.5 * (_spectral_radius(Mb) + 1.0)
+        Pb = scipy.linalg.solve_discrete_lyapunov((Mb / r0).T, np.eye(nx))
+        lam = np.linalg.eigvalsh(0.5 * (Pb + Pb.T))
+        Mb_P = r0 * np.sqrt(1.0 - 1.0 / lam[-1])
+        eps_f = min(eps, 0.5 * (1.0 - Mb_P) / np.sqrt(lam[-1] / lam[0]))
+        eps_k = eps
+
+    plant = TanhPlant(A, B, C, E, F, eps_f)
+    observer = TanhObserver(plant, Lb)
+
+    def k(xhat_K):
+        z = np.tanh(G1 @ xhat_K)
+        return -KK @ xhat_K + eps_k * G2 @ z, z
+
+    def k_vjp(u_bar, z):
+        return -T(KK) @ u_bar + eps_k * T(G1) @ ((1.0 - z ** 2) * (T(G2) @ u_bar))
+
+    K = converse.certainty_equivalence_controller(TanhObserver(plant, LK), k, k_vjp, nu)
+    return TanhSystem(plant, observer, blocks.BaseController(-Kb, np.zeros((nu, ny))), K,
+                      rho, P, gamma)
+
+
+class FullStateObserverCache(NamedTuple):
+    y: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class FullStateObserver:
+    """xhat+ = f(y, u) (Cor 2): the plant model evaluated at the measured state; yhat = xhat."""
+
+    plant: TanhPlant
+
+    @property
+    def C(self):
+        return np.eye(self.plant.A.shape[0])
+
+    @property
+    def nx(self):
+        return self.plant.A.shape[0]
+
+    def step(self, xhat, y, u):
+        return self.plant.f(y, u), FullStateObserverCache(y)
+
+    def step_vjp(self, xhat_next_bar, cache):
+        y_bar, u_bar = self.plant.f_vjp(xhat_next_bar, cache.y)
+        return np.zeros_like(xhat_next_bar), y_bar, u_bar
+
+
+def _full_state_system(seed: int, nx: int, nu: int):
+    """Nonlinear full-state plant (eq. system-state-feedback) with C = I, a static
+    base k(y) = -K y (Kx = 0, Ky = -K, LQR on the linear part) and a dynamic nonlinear
+    K: phi+ = A_K phi + B_K y, u = -K y + C_K phi + 0.3 G2 tanh(G1 y)."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((nx, nx))
+    A *= rng.uniform(0.5, 1.2) / max(_spectral_radius(A), 1e-3)
+    B = rng.standard_normal((nx, nu))
+    E, F = rng.standard_normal((nx, nx)), rng.standard_normal((nx, nx))
+    plant = TanhPlant(A, B, np.eye(nx), E / np.linalg.norm(E, 2), F / np.linalg.norm(F, 2), 0.2)
+    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
+    nphi = int(rng.integers(1, 4))
+    AK = rng.standard_normal((nphi, nphi))
+    AK *= 0.8 / max(_spectral_radius(AK), 1e-3)
+    BK, CK = rng.standard_normal((nphi, nx)), 0.3 * rng.standard_normal((nu, nphi))
+    G1, G2 = rng.standard_normal((2, nx)), rng.standard_normal((nu, 2))
+
+    def f_K(phi, y):
+        return AK @ phi + BK @ y, None
+
+    def f_K_vjp(phi_next_bar, cache):
+        return T(AK) @ phi_next_bar, T(BK) @ phi_next_bar
+
+    def h_K(phi, y):
+        z = np.tanh(G1 @ y)
+        return -Kb @ y + CK @ phi + 0.3 * G2 @ z, z
+
+    def h_K_vjp(u_bar, z):
+        y_bar = -T(Kb) @ u_bar + 0.3 * T(G1) @ ((1 - z ** 2) * (T(G2) @ u_bar))
+        return T(CK) @ u_bar, y_bar
+
+    K = converse.Controller(f_K, f_K_vjp, h_K, h_K_vjp, nphi, nx, nu)
+    base = blocks.BaseController(np.zeros((nu, nx)), -Kb)
+    return plant, FullStateObserver(plant), base, K
+
+
+# ---------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------
+
+def _youla_u(plant, observer, base, qk, x0, xhat0, q0, W, V):
+    """Control sequence of the Youla controller with Q = qk (closed_loop.simulate)."""
+    task = cl.Task(plant, observer, base, blocks.QuadraticCost(np.eye(plant.sizes[0]),
+                                                               np.eye(plant.sizes[1])))
+    B = x0.shape[-1]
+    state0 = cl.LoopState(x=x0, xhat=xhat0, s2=np.zeros((0, B)), q=q0, s1=np.zeros((0, B)))
+    return cl.simulate(task, cl.Policy("youla"), qk, state0, W, V, prepared=True)
+
+
+def _u_error(u_youla, u_direct):
+    """max |u_Y - u_K| / max(1, max |u_K|)."""
+    return float(np.max(np.abs(u_youla - u_direct)) / max(1.0, np.max(np.abs(u_direct))))
+
+
+def _qk_rollout(qk, q0, R):
+    Q, OUT, _ = models.rollout(qk, q0, R)
+    return Q, OUT
+
+
+def _fit_rate(d: np.ndarray, floor: float, envelope: bool = True) -> float:
+    """Exponential rate of a distance sequence: exp(slope) of a least-squares line
+    through log d_t over the second half of the horizon, using only d_t > floor (the
+    round-off level of the states, where the distance stops carrying information).
+
+    With ``envelope`` the fit is on the tail maximum max_{s >= t} d_s, so that a
+    decaying but oscillating distance (complex modes) is not misread; the raw sequence
+    is used for growing distances (the contrast cases)."""
+    if envelope:
+        d = np.maximum.accumulate(d[::-1])[::-1]
+    t = np.arange(d.size)
+    keep = (t >= d.size // 2) & (d > floor)
+    if keep.sum() < 3:   # reached round-off in the first half: fit where it is alive
+        keep = d > floor
+    slope = np.polyfit(t[keep], np.log(d[keep]), 1)[0]
+    return float(np.exp(slope))
+
+
+def _pair_gain(qk, q0, R_b, iters=15, rng=None):
+    """Largest ||Delta utilde||_T / ||Delta ytilde||_T found over input pairs
+    (R_b + dR, R_b), same initial state, by power iteration on the linearisation:
+    dR <- J^T J dR with J dR from the pair and J^T from models.rollout_vjp (Q_K's VJP).
+    Every ratio reported is that of an actual pair."""
+    _, OUT_b, cache = models.rollout(qk, q0, R_b)
+    dR = rng.standard_normal(R_b.shape)
+    scale = 1e-3 * max(1.0, np.linalg.norm(R_b))
+    best = 0.0
+    for _ in range(iters):
+        dR *= scale / np.linalg.norm(dR)
+        _, OUT_a, _ = models.rollout(qk, q0, R_b + dR)
+        dOUT = OUT_a - OUT_b
+        best = max(best, np.linalg.norm(dOUT) / np.linalg.norm(dR))
+        _, _, dR = models.rollout_vjp(None, dOUT, cache)
+        if not np.linalg.norm(dR) > 0:
+            break
+    return best
+
+
+def _hinf(sys: control.StateSpace, n: int = 4000) -> tuple[float, float]:
+    """(H-infinity norm, peak frequency in Hz) of a stable discrete SISO system:
+    |G(e^{jw dt})| from control.frequency_response on a log grid up to Nyquist, then
+    a bounded scalar refinement around the best grid point."""
+    dt = sys.dt
+    nyq = np.pi / dt * (1 - 1e-12)
+    om = np.logspace(-6, np.log10(nyq), n)
+    mag = np.abs(control.frequency_response(sys, om).magnitude).reshape(-1)
+    i = int(np.argmax(mag))
+    lo, hi = om[max(i - 1, 0)], om[min(i + 1, n - 1)]
+    res = minimize_scalar(lambda w: -float(np.abs(sys(np.exp(1j * w * dt))).ravel()[0]),
+                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-10})
+    if -res.fun > mag[i]:
+        return float(-res.fun), float(res.x / (2 * np.pi))
+    return float(mag[i]), float(om[i] / (2 * np.pi))
+
+
+def _hinf_mimo(F: blocks.LinearSS, n: int = 2000) -> float:
+    """max singular value of F(e^{jw}) on a grid over [0, pi] with local refinement
+    (F a discrete LinearSS, dt = 1), via python-control's frequency response."""
+    sys = control.ss(F.A, F.B, F.C, F.D, True)
+    om = np.linspace(0, np.pi, n)
+    resp = control.frequency_response(sys, om)
+    H = resp.complex if hasattr(resp, "complex") else resp.fresp
+    H = np.asarray(H).reshape(F.C.shape[0], F.B.shape[1], n)
+    sv = np.array([np.linalg.norm(H[:, :, k], 2) for k in range(n)])
+    i = int(np.argmax(sv))
+
+    def neg(w):
+        z = np.exp(1j * w)
+        G = F.C @ np.linalg.solve(z * np.eye(F.A.shape[0]) - F.A, F.B) + F.D
+        return -np.linalg.norm(G, 2)
+
+    res = minimize_scalar(neg, bounds=(om[max(i - 1, 0)], om[min(i + 1, n - 1)]),
+                          method="bounded", options={"xatol": 1e-12})
+    return float(max(sv[i], -res.fun))
+
+
+# ---------------------------------------------------------------------------------
+# Theorem 6 / Corollaries 2-3: Q_K reproduces K
+# ---------------------------------------------------------------------------------
+
+def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon):
+    sysm = _lti_system(seed, nx, nu, ny, ky)
+    rng = np.random.default_rng(seed + 1)
+    K = converse.linear_controller(sysm.K)
+    qk = converse.QK(K, sysm.observer, sysm.base)
+    B = 3
+    x0 = rng.standard_normal((nx, B))
+    xhat0 = rng.standard_normal((nx, B))            # any value: the copy must match it
+    phi0 = rng.standard_normal((K.n_phi, B))
+    W = 0.3 * rng.standard_normal((horizon, nx, B))
+    V = 0.3 * rng.standard_normal((horizon, ny, B))
+    direct = converse.rollout_controller(sysm.plant, K, x0, phi0, W, V)
+    youla = _youla_u(sysm.plant, sysm.observer, sysm.base, qk, x0, xhat0,
+                     converse.initial_state(qk, xhat0, phi0), W, V)
+    err = _u_error(youla.u, direct.u)
+    assert err <= U_TOL, err
+    np.testing.assert_allclose(youla.x, direct.x, rtol=0,
+                               atol=U_TOL * max(1, np.abs(direct.x).max()))
+    # Q_K's realisation (converse.linear_qk) is the same map as the model step.
+    R = rng.standard_normal((horizon, ny, B))
+    q0 = rng.standard_normal((qk.sizes[1], B))
+    _, OUT = _qk_rollout(qk, q0, R)
+    lin = converse.linear_qk(sysm.K, sysm.observer, sysm.base)
+    s, OUT_lin = q0, []
+    for t in range(horizon):
+        s, r, _ = lin.step(s, R[t])
+        OUT_lin.append(r)
+    assert np.max(np.abs(OUT - np.array(OUT_lin))) <= 1e-10 * max(1, np.abs(OUT).max())
+    # Q_K of the base controller itself (K = K_b, realised with its own observer copy)
+    # is the zero Youla parameter when both copies start equal.
+    A, Bm, C, L = sysm.observer.A, sysm.observer.B, sysm.observer.C, sysm.observer.L
+    Kx, Ky = sysm.base.Kx, sysm.base.Ky
+    Kb_ss = blocks.LinearSS(A + Bm @ Kx - L @ C, L + Bm @ Ky, Kx, Ky)
+    qb = converse.QK(converse.linear_controller(Kb_ss), sysm.observer, sysm.base)
+    xh = rng.standard_normal((nx, B))
+    _, OUT_b = _qk_rollout(qb, converse.initial_state(qb, xh, xh), R)
+    assert np.max(np.abs(OUT_b)) <= 1e-10 * max(1, np.abs(R).max())
+    # The initial condition is required: a wrong copy xhat'_0 changes u.
+    wrong = _youla_u(sysm.plant, sysm.observer, sysm.base, qk, x0, xhat0,
+                     converse.initial_state(qk, xhat0 + 1.0, phi0), W, V)
+    assert _u_error(wrong.u, direct.u) > 1e-6
+    return err
+
+
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), ny=st.integers(1, 2),
+       ky=st.booleans(), horizon=st.integers(20, 120))
+@FAST
+def test_thm6_lti_controller_reproduced(seed, nx, nu, ny, ky, horizon):
+    """Thm 6 with an LTI plant, LQG base (random weights, optional Ky) and a random
+    stabilising LTI K (sr < 0.999): the Youla loop with Q = Q_K gives K's u (and x) to
+    1e-10 (relative to max(1, |u|)) from random x0, xhat0, phi0 and noise; Q_K's
+    model step equals its LTI realisation to 1e-10; Q_K of K = K_b is zero (to 1e-10);
+    a mismatched copy xhat'_0 = xhat_0 + 1 gives a control error > 1e-6 (the initial
+    condition is needed)."""
+    _check_lti_reproduced(seed, nx, nu, ny, ky, horizon)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), ny=st.integers(1, 3),
+       ky=st.booleans(), horizon=st.integers(20, 400))
+@SLOW
+def test_thm6_lti_controller_reproduced_slow(seed, nx, nu, ny, ky, horizon):
+    """Slow variant of :func:`test_thm6_lti_controller_reproduced`."""
+    _check_lti_reproduced(seed, nx, nu, ny, ky, horizon)
+
+
+def _check_full_state(seed, nx, nu, horizon):
+    plant, observer, base, K = _full_state_system(seed, nx, nu)
+    qk = converse.QK(K, observer, base)
+    rng = np.random.default_rng(seed + 1)
+    B = 3
+    x0 = rng.standard_normal((nx, B))
+    xhat0 = np.zeros((nx, B))                        # f(x_{-1}, .) := 0 (system-state-feedback)
+    phi0 = rng.standard_normal((K.n_phi, B))
+    W = 0.1 * rng.standard_normal((horizon, nx, B))
+    V = np.zeros((horizon, nx, B))                   # y = x exactly
+    direct = converse.rollout_controller(plant, K, x0, phi0, W, V)
+    assert np.all(np.isfinite(direct.u))
+    youla = _youla_u(plant, observer, base, qk, x0, xhat0,
+                     converse.initial_state(qk, xhat0, phi0), W, V)
+    err = _u_error(youla.u, direct.u)
+    assert err <= U_TOL, err
+    # innovations are ytilde_t = w_{t-1} (eq. state-feedback-innovations), w_{-1} = x_0
+    ytilde = youla.y - youla.xhat[:-1]
+    w_prev = np.concatenate([x0[None], W[:-1]])
+    assert np.max(np.abs(ytilde - w_prev)) <= 1e-10 * max(1, np.abs(youla.x).max())
+    return err
+
+
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), horizon=st.integers(20, 120))
+@FAST
+def test_cor2_full_state_controller_reproduced(seed, nx, nu, horizon):
+    """Cor 2 (Thm 2.2 converse): nonlinear full-state plant, observer xhat+ = f(y, u),
+    static base k(y), a dynamic nonlinear K: Q_K reproduces K's u to 1e-10, and the
+    innovations equal w_{t-1} to 1e-10."""
+    _check_full_state(seed, nx, nu, horizon)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), horizon=st.integers(20, 400))
+@SLOW
+def test_cor2_full_state_controller_reproduced_slow(seed, nx, nu, horizon):
+    """Slow variant of :func:`test_cor2_full_state_controller_reproduced`."""
+    _check_full_state(seed, nx, nu, horizon)
+
+
+def _check_cor3(seed, nx, nu, ny, horizon, eps):
+    s = _tanh_system(seed, nx, nu, ny, eps)
+    qk = converse.QK(s.controller, s.observer, s.base)
+    rng = np.random.default_rng(seed + 1)
+    B = 3
+    x0 = rng.standard_normal((nx, B))
+    xhat0 = rng.standard_normal((nx, B))
+    phi0 = rng.standard_normal((nx, B))
+    W = 0.3 * rng.standard_normal((horizon, nx, B))
+    V = 0.3 * rng.standard_normal((horizon, ny, B))
+    direct = converse.rollout_controller(s.plant, s.controller, x0, phi0, W, V)
+    assert np.all(np.isfinite(direct.u))
+    youla = _youla_u(s.plant, s.observer, s.base, qk, x0, xhat0,
+                     converse.initial_state(qk, xhat0, phi0), W, V)
+    err = _u_error(youla.u, direct.u)
+    assert err <= U_TOL, err
+    return err
+
+
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), ny=st.integers(1, 2),
+       horizon=st.integers(20, 120), eps=st.sampled_from([0.1, 0.5, 1.0]))
+@FAST
+def test_cor3_certainty_equivalence_reproduced(seed, nx, nu, ny, horizon, eps):
+    """Cor 3: nonlinear plant x+ = A x + B u + eps_f E tanh(F x) + w, certainty-
+    equivalence base (xhat+ = f(xhat, u) + L_b ytilde, u = -K_b xhat) and a nonlinear
+    certainty-equivalence K with its own observer gain L_K and u = -K_K xhat_K +
+    eps G2 tanh(G1 xhat_K): the Youla loop with Q_K gives K's u to 1e-10 (eps_f =
+    min(eps, cap), the cap making the base-controlled model certifiably contracting, A1)."""
+    _check_cor3(seed, nx, nu, ny, horizon, eps)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), ny=st.integers(1, 3),
+       horizon=st.integers(20, 400), eps=st.sampled_from([0.1, 0.5, 1.0, 2.0]))
+@SLOW
+def test_cor3_certainty_equivalence_reproduced_slow(seed, nx, nu, ny, horizon, eps):
+    """Slow variant of :func:`test_cor3_certainty_equivalence_reproduced`."""
+    _check_cor3(seed, nx, nu, ny, horizon, eps)
+
+
+# ---------------------------------------------------------------------------------
+# Q_K is contracting and Lipschitz
+# ---------------------------------------------------------------------------------
+
+def _qk_and_certificate(kind, seed, nx, nu, ny):
+    """(Q_K, rate rho, metric P, l2-gain bound gamma) for an LTI or a certified tanh case.
+
+    LTI: Q_K's state matrix M (converse.linear_qk), P from (M/r0)^T P (M/r0) - P = -I,
+    rho = r0 sqrt(1 - 1/lmax P); gamma = H-infinity norm of the realisation."""
+    if kind == "lti":
+        s = _lti_system(seed, nx, nu, ny, ky=True)
+        qk = converse.QK(converse.linear_controller(s.K), s.observer, s.base)
+        lin = converse.linear_qk(s.K, s.observer, s.base)
+        r0 = 0.5 * (_spectral_radius(lin.A) + 1.0)
+        P = scipy.linalg.solve_discrete_lyapunov((lin.A / r0).T, np.eye(lin.A.shape[0]))
+        P = 0.5 * (P + P.T)
+        rho = r0 * np.sqrt(1.0 - 1.0 / np.linalg.eigvalsh(P)[-1])
+        return qk, rho, P, _hinf_mimo(lin)
+    s = _tanh_system(seed, nx, nu, ny, eps=None)
+    return converse.QK(s.controller, s.observer, s.base), s.rho, s.P, s.gamma
+
+
+def _check_contracting(kind, seed, nx, nu, ny, horizon):
+    qk, rho, P, _ = _qk_and_certificate(kind, seed, nx, nu, ny)
+    assert rho < 1
+    rng = np.random.default_rng(seed + 2)
+    B = 2
+    nq = qk.sizes[1]
+    R = rng.standard_normal((horizon, ny, B))        # same ytilde for both trajectories
+    qa, qb = rng.standard_normal((nq, B)), rng.standard_normal((nq, B))
+    Qa, _ = _qk_rollout(qk, qa, R)
+    Qb, _ = _qk_rollout(qk, qb, R)
+    dQ = Qa - Qb                                                   # (T+1, nq, B)
+    dP = np.sqrt(np.einsum("tib,ij,tjb->tb", dQ, P, dQ))           # |dq_t|_P
+    # certified bound |dq_t|_P <= rho^t |dq_0|_P (round-off floor 1e-12 |dq_0|_P)
+    bound = rho ** np.arange(horizon + 1)[:, None] * dP[0] * (1 + 1e-9) + 1e-12 * dP[0]
+    assert np.all(dP <= bound), float(np.max(dP / bound))
+    floor = 1e-11 * max(1.0, np.abs(Qa).max(), np.abs(Qb).max())
+    rates = [_fit_rate(np.linalg.norm(dQ[:, :, b], axis=1), floor) for b in range(B)]
+    assert max(rates) < 1.0
+    return float(np.max(dP[1:] / bound[1:])), max(rates), rho
+
+
+@pytest.mark.parametrize("kind", ["lti", "tanh"])
+@given(seed=seeds, nx=st.integers(1, 3), nu=st.integers(1, 2), ny=st.integers(1, 2))
+@settings(max_examples=10, deadline=None)
+def test_qk_contracting(kind, seed, nx, nu, ny):
+    """Thm 6: Q_K is contracting. Two Q_K trajectories from random different states
+    under the same random ytilde satisfy the certified bound |dq_t|_P <= rho^t |dq_0|_P
+    at every t (LTI: P from a Lyapunov equation of Q_K's state matrix; tanh: the
+    quadratic certificate of ``_tanh_system``), and the decay rate fitted to the
+    Euclidean distance is < 1."""
+    _check_contracting(kind, seed, nx, nu, ny, horizon=300)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["lti", "tanh"])
+@given(seed=seeds, nx=st.integers(1, 5), nu=st.integers(1, 3), ny=st.integers(1, 3))
+@settings(max_examples=80, deadline=None)
+def test_qk_contracting_slow(kind, seed, nx, nu, ny):
+    """Slow variant of :func:`test_qk_contracting`."""
+    _check_contracting(kind, seed, nx, nu, ny, horizon=1000)
+
+
+def _check_lipschitz(kind, seed, nx, nu, ny, horizons):
+    qk, _, _, gamma = _qk_and_certificate(kind, seed, nx, nu, ny)
+    assert np.isfinite(gamma)
+    rng = np.random.default_rng(seed + 3)
+    q0 = rng.standard_normal((qk.sizes[1], 1))
+    gains = []
+    for horizon in horizons:
+        R_b = rng.standard_normal((horizon, ny, 1))
+        gains.append(_pair_gain(qk, q0, R_b, rng=rng))
+    assert all(g > 0 for g in gains)
+    tol = 1e-6 if kind == "lti" else 0.0
+    assert max(gains) <= gamma * (1 + tol), (gains, gamma)
+    return max(gains) / gamma
+
+
+@pytest.mark.parametrize("kind", ["lti", "tanh"])
+@given(seed=seeds, nx=st.integers(1, 3), nu=st.integers(1, 2), ny=st.integers(1, 2))
+@settings(max_examples=5, deadline=None)
+def test_qk_lipschitz(kind, seed, nx, nu, ny):
+    """Thm 6: Q_K is Lipschitz. Over input pairs with the same initial state (found by
+    power iteration with Q_K's own VJP), ||d utilde||_T / ||d ytilde||_T at horizons 25,
+    100, 400 stays below one horizon-independent bound: the H-infinity norm of Q_K's
+    realisation (LTI, to 1e-6) or the certified gain c g/(1 - rho) (tanh)."""
+    _check_lipschitz(kind, seed, nx, nu, ny, horizons=(25, 100, 400))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["lti", "tanh"])
+@given(seed=seeds, nx=st.integers(1, 5), nu=st.integers(1, 3), ny=st.integers(1, 3))
+@settings(max_examples=40, deadline=None)
+def test_qk_lipschitz_slow(kind, seed, nx, nu, ny):
+    """Slow variant of :func:`test_qk_lipschitz` (horizons up to 1600)."""
+    _check_lipschitz(kind, seed, nx, nu, ny, horizons=(25, 100, 400, 1600))
+
+
+# ---------------------------------------------------------------------------------
+# VJP of Q_K's step (so that a loop containing it can be trained through)
+# ---------------------------------------------------------------------------------
+
+def _check_gradcheck(seed, nx, nu, ny):
+    s = _tanh_system(seed, nx, nu, ny, eps=0.5)
+    qk = converse.QK(s.controller, s.observer, s.base)
+    rng = np.random.default_rng(seed + 4)
+    B = 2
+    nq = qk.sizes[1]
+    q, r = rng.standard_normal((nq, B)), rng.standard_normal((ny, B))
+    q_next_bar, out_bar = rng.standard_normal((nq, B)), rng.standard_normal((nu, B))
+    q_next, out, cache = models.step(qk, q, r)
+    q_bar, r_bar, _ = models.step_vjp_signals(cache, q_next_bar, out_bar)
+
+    def loss(z):
+        qn, o, _ = models.step(qk, z["q"], z["r"])
+        return float(np.sum(qn * q_next_bar) + np.sum(o * out_bar))
+
+    err_step = gradcheck.entrywise_error(loss, {"q": q_bar, "r": r_bar}, {"q": q, "r": r})
+    assert err_step < GRAD_TOL, err_step
+    # Whole closed loop with Q_K inside (plant, observer, base, Q_K): directional check
+    # of closed_loop.rollout_vjp w.r.t. the initial LoopState.
+    task = cl.Task(s.plant, s.observer, s.base, blocks.QuadraticCost(np.eye(nx), np.eye(nu)))
+    horizon = 15
+    W = 0.1 * rng.standard_normal((horizon, nx, B))
+    V = 0.1 * rng.standard_normal((horizon, ny, B))
+    state0 = cl.LoopState(x=rng.standard_normal((nx, B)), xhat=rng.standard_normal((nx, B)),
+                          s2=np.zeros((0, B)), q=rng.standard_normal((nq, B)),
+                          s1=np.zeros((0, B)))
+    policy = cl.Policy("youla")
+
+    def J(st0):
+        return float(np.sum(cl.rollout(task, policy, qk, st0, W, V)[0]))
+
+    G, _, c = cl.rollout(task, policy, qk, state0, W, V)
+    _, state0_bar = cl.rollout_vjp(np.ones_like(G), c)
+    err_loop, _, _ = gradcheck.directional_error(J, state0_bar, state0, rng, h=1e-6)
+    assert err_loop < GRAD_TOL, err_loop
+    return max(err_step, err_loop)
+
+
+@given(seed=seeds, nx=st.integers(1, 3), nu=st.integers(1, 2), ny=st.integers(1, 2))
+@settings(max_examples=15, deadline=None)
+def test_qk_step_vjp_gradcheck(seed, nx, nu, ny):
+    """Q_K's step VJP (registered as models.step_vjp_signals) against entrywise central
+    differences over (q, ytilde), and closed_loop.rollout_vjp of a loop containing Q_K
+    against a directional central difference, both rel err < 1e-6 (tanh system)."""
+    _check_gradcheck(seed, nx, nu, ny)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 5), nu=st.integers(1, 3), ny=st.integers(1, 3))
+@settings(max_examples=60, deadline=None)
+def test_qk_step_vjp_gradcheck_slow(seed, nx, nu, ny):
+    """Slow variant of :func:`test_qk_step_vjp_gradcheck`."""
+    _check_gradcheck(seed, nx, nu, ny)
+
+
+# ---------------------------------------------------------------------------------
+# Proposition 2 on the cart-pole (spec 4.2-4.4)
+# ---------------------------------------------------------------------------------
+
+def _w2_gd(m_p: float) -> control.StateSpace:
+    """W2 G_d: utilde -> ytilde of the base loop (spec 4.4) followed by the Youla W2."""
+    F = cp.w2_youla()
+    W2 = control.ss(F.A, F.B, F.C, F.D, cp.DT)
+    return control.series(cp.base_loop(m_p)[1, 0], W2)
+
+
+PROP2_MASSES = np.array([0.14, 0.2, 0.275, 0.35])
+
+
+def test_prop2_hinf_norm():
+    """Spec 4.4: ||W2 G_d||_inf computed with python-control's frequency response is
+    0.56251 to 4 digits (rel 1e-4), worst at m_p = 0.35 with the peak at 0.344 Hz (to
+    1e-3 Hz); at every test mass it is <= that value, and the base loop G_Delta is
+    stable (spectral radius < 1) there, as Proposition 2 assumes."""
+    n14, _ = _hinf(_w2_gd(0.14))
+    n35, f35 = _hinf(_w2_gd(0.35))
+    norm = max(n14, n35)
+    assert norm == n35
+    assert abs(norm / cp.HINF_DY_FILT - 1) < 1e-4, norm
+    assert abs(f35 - 0.344) < 1e-3
+    for m in PROP2_MASSES:
+        assert _hinf(_w2_gd(m))[0] <= norm * (1 + 1e-9)
+        assert _spectral_radius(cp.base_loop(m).A) < 1
+
+
+def _cartpole_closed_loop_matrix(m_p: float, Aq, Bq, Cq, Dq) -> np.ndarray:
+    """State matrix of the cart-pole loop (spec 5.2, noise-free) with a linear Qbar
+    (Aq, Bq, Cq, Dq) after the Youla W2: state [x; xhat; s2; q]."""
+    K, L = cp.base_lqg()
+    A, An, Bc, C = cp.A_matrix(m_p), cp.A_NOM, cp.B, cp.C
+    F = cp.w2_youla()
+    nq = Aq.shape[0]
+    n = 12 + nq
+    sel = lambda i, k: np.eye(n)[i:i + k]                      # noqa: E731
+    X, Xh, S, Q = sel(0, 4), sel(4, 4), sel(8, 4), sel(12, nq)
+    Ey = C @ X - C @ Xh                                        # ytilde
+    Er = F.C @ S + F.D @ Ey                                    # r = W2(ytilde)
+    Eu = -K @ Xh + Cq @ Q + Dq @ Er                            # u = -K xhat + utilde
+    return np.vstack([A @ X + Bc @ Eu, An @ Xh + Bc @ Eu + L @ Ey,
+                      F.A @ S + F.B @ Ey, Aq @ Q + Bq @ Er])
+
+
+def _delay_qbar(k: int, c: float) -> ren.ExplicitREN:
+    """Qbar(z) = c z^-k as a linear explicit REN (nv = 0): gain exactly |c|."""
+    A = np.eye(k, k=-1)
+    B2 = np.zeros((k, 1))
+    B2[0, 0] = 1.0
+    C2 = np.zeros((1, k))
+    C2[0, -1] = c
+    z = np.zeros
+    return ren.ExplicitREN(A=A, B1=z((k, 0)), B2=B2, C1=z((0, k)), C2=C2, D11=z((0, 0)),
+                           D12=z((0, 1)), D21=z((1, 0)), D22=z((1, 1)), bx=z((k, 1)),
+                           bv=z((0, 1)), by=z((1, 1)), activation="identity")
+
+
+CONTRAST_DELAY, CONTRAST_PRODUCT = 30, 4.0   # gamma(Qbar) ||W2 G_d|| = 4, well above 1
+
+
+def _check_linear_small_gain(seed, nx):
+    rng = np.random.default_rng(seed)
+    gamma = cp.GAMMA_YOULA                                    # 0.95 / 0.56251
+    p = ren.LipschitzREN.init(1, nx, 0, 1, gamma=gamma, rng=rng)
+    e, _ = ren.direct_to_explicit(p)
+    radii = [_spectral_radius(_cartpole_closed_loop_matrix(m, e.A, e.B2, e.C2, e.D22))
+             for m in cp.masses(64)]
+    assert max(radii) < 1.0, max(radii)
+    return max(radii)
+
+
+@given(seed=seeds, nx=st.integers(1, 6))
+@settings(max_examples=10, deadline=None)
+def test_prop2_linear_small_gain(seed, nx):
+    """Prop 2 / Remark 2 with a linear Qbar (random Lipschitz REN with nv = 0, gamma =
+    0.95/0.56251): the cart-pole loop is stable (spectral radius < 1, i.e. contracting)
+    at all 64 masses in [0.14, 0.35]. Contrast: Qbar = c z^-30 with |c| ||W2 G_d|| = 4
+    has spectral radius > 1 at m_p = 0.35."""
+    _check_linear_small_gain(seed, nx)
+    d = _delay_qbar(CONTRAST_DELAY, CONTRAST_PRODUCT / cp.HINF_DY_FILT)
+    assert _spectral_radius(_cartpole_closed_loop_matrix(0.35, d.A, d.B2, d.C2, d.D22)) > 1
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 12))
+@settings(max_examples=60, deadline=None)
+def test_prop2_linear_small_gain_slow(seed, nx):
+    """Slow variant of :func:`test_prop2_linear_small_gain`."""
+    _check_linear_small_gain(seed, nx)
+
+
+def _cartpole_distances(m: Any, horizon: int, seed: int) -> tuple[np.ndarray, float]:
+    """|chi^a_t - chi^b_t| per mass (PROP2_MASSES) for two cart-pole loops with the same
+    noise and different random initial states chi = [x; xhat; s2; q]: (T + 1, n_m), and
+    the round-off floor 1e-11 max(1, max |chi|) of those distances."""
+    rng = np.random.default_rng(seed)
+    nm = PROP2_MASSES.size
+    task = cp.task(np.concatenate([PROP2_MASSES, PROP2_MASSES]))   # columns a | b
+    policy = cl.Policy("youla", W2=cp.w2_youla())
+    W = np.sqrt(cp.SIGMA_W) * rng.standard_normal((horizon, cp.nw, nm))
+    V = np.sqrt(cp.SIGMA_V) * rng.standard_normal((horizon, cp.ny, nm))
+    W, V = np.concatenate([W, W], -1), np.concatenate([V, V], -1)
+    state = cl.initial_state(task, policy, m, cp.sample_episode_x0(rng, 2 * nm))
+    state = dataclasses.replace(state, xhat=0.5 * rng.standard_normal(state.xhat.shape),
+                                s2=1e-3 * rng.standard_normal(state.s2.shape),
+                                q=rng.standard_normal(state.q.shape))
+    D = np.empty((horizon + 1, nm))
+    scale = 1.0
+    for t in range(horizon + 1):
+        chi = np.concatenate([state.x, state.xhat, state.s2, state.q])
+        D[t] = np.linalg.norm(chi[:, :nm] - chi[:, nm:], axis=0)
+        scale = max(scale, float(np.abs(chi).max()))
+        if t < horizon:
+            state, _, _ = cl.step(task, policy, m, state, W[t], V[t])
+    return D, 1e-11 * scale
+
+
+PROP2_HORIZON = 6000
+
+
+def _check_ren_contracting(seed, activation, nx, nv):
+    rng = np.random.default_rng(seed)
+    gamma = 0.95 / _hinf(_w2_gd(0.35))[0]
+    assert gamma * _hinf(_w2_gd(0.35))[0] < 1
+    p = ren.LipschitzREN.init(1, nx, nv, 1, gamma=gamma, rng=rng, activation=activation)
+    m, _ = models.prepare(p)
+    D, floor = _cartpole_distances(m, PROP2_HORIZON, seed + 1)
+    worst, worst_rate = 0.0, 0.0
+    for j in range(PROP2_MASSES.size):
+        rate = _fit_rate(D[:, j], floor)
+        assert rate < 1.0, (PROP2_MASSES[j], rate)
+        shrink = D[-1, j] / D.max(axis=0)[j]
+        assert shrink < 0.5, (PROP2_MASSES[j], shrink)
+        worst = max(worst, shrink)
+        worst_rate = max(worst_rate, rate)
+    return worst, worst_rate
+
+
+@given(seed=seeds, activation=st.sampled_from(["relu", "tanh"]))
+@settings(max_examples=4, deadline=None)
+def test_prop2_ren_closed_loop_contracting(seed, activation):
+    """Prop 2 with a random (Glorot) Lipschitz REN Qbar, gamma(Qbar) ||W2 G_d|| = 0.95:
+    at m_p = 0.14, 0.2, 0.275, 0.35 two closed-loop trajectories with the same noise
+    from different random [x; xhat; s2; q] converge: over 6000 steps the distance falls
+    below half its maximum and its fitted rate is < 1. Contrast: the linear
+    Qbar = c z^-30 with |c| ||W2 G_d|| = 4 makes the distance at m_p = 0.35 grow by > 100."""
+    _check_ren_contracting(seed, activation, nx=4, nv=6)
+    D, floor = _cartpole_distances(
+        _delay_qbar(CONTRAST_DELAY, CONTRAST_PRODUCT / cp.HINF_DY_FILT), PROP2_HORIZON, seed + 1)
+    assert D[-1, -1] / D[0, -1] > 100
+    assert _fit_rate(D[:, -1], floor, envelope=False) > 1
+
+
+@pytest.mark.slow
+@given(seed=seeds, activation=st.sampled_from(["relu", "tanh"]), nx=st.integers(1, 8),
+       nv=st.integers(1, 16))
+@settings(max_examples=20, deadline=None)
+def test_prop2_ren_closed_loop_contracting_slow(seed, activation, nx, nv):
+    """Slow variant of :func:`test_prop2_ren_closed_loop_contracting` (sizes drawn)."""
+    _check_ren_contracting(seed, activation, nx, nv)

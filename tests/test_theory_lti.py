@@ -1,0 +1,291 @@
+"""Theorem 1 (part 1), Proposition 1 and Theorem 5 as properties: the decoupled cases.
+
+Row 1 of Table 1 (``tab:youla-theory``: LTI, partially observed, incremental), with
+the decoupling argument of Sec. V-C that also covers row 2 (state feedback) and the
+no-uncertainty case of Corollary 1. The full test -> paper table of the theory tests is
+in the docstring of ``test_theory_contraction.py``; the rows for this module:
+
+============================================= ============================== ===========
+test                                          paper result (label)           Table 1 row
+============================================= ============================== ===========
+test_thm1_lti_closed_loop_contracts           Thm 1.1 ``thm:youla-lti``      1
+test_thm1_thm5_lti_gain_does_not_grow         Thm 1.1, Thm 5                 1
+                                              ``thm:youla-decoupled``
+test_destabilising_q_gain_grows               (contrast for the above)       1
+test_prop1_innovations_do_not_depend_on_q     Prop 1 ``prop:innov-system``   1, 2, 8
+                                              (LTI, state feedback, Cor 1)
+test_prop1_contrast_coupled_innovations       Ex 1 ``ex:counter-example-1``  8
+============================================= ============================== ===========
+
+Random plants come from :mod:`youla_ref.random_systems` (LQG designs from
+:mod:`youla_ref.lqg`), Youla parameters are random perturbed RENs, and every bound is
+computed from certificates: the REN's LMI certificate, Lyapunov metrics of A - BK and
+A - LC, and H-infinity norms (python-control) of the LTI parts. Each property test
+prints (``-s``) and records (``record_property``) how many systems it saw and the worst
+ratio measured / bound (< 1 passes).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from youla_ref import analysis, closed_loop, models, ren
+from youla_ref import random_systems as rs
+from youla_ref.systems import example1
+
+POLICY = closed_loop.Policy("youla")
+SEEDS = st.integers(0, 2 ** 31 - 1)
+KINDS = st.sampled_from(["contracting", "lipschitz"])
+FAST, SLOW = 30, 300          # examples per property: default run, -m slow
+FAST_GAIN, SLOW_GAIN = 10, 150  # the gradient-attack properties (about 0.6 s each)
+
+
+class Worst:
+    """Number of systems checked and, per named bound, the worst (largest) ratio
+    measured / bound seen (a ratio <= 1 passes; 1 - ratio is the margin)."""
+
+    def __init__(self):
+        self.n, self.ratios = 0, {}
+
+    def add(self, **ratios: float) -> None:
+        self.n += 1
+        for name, r in ratios.items():
+            self.ratios[name] = max(self.ratios.get(name, -np.inf), float(r))
+
+
+def _run(record_property, build, n_examples: int, label: str) -> Worst:
+    worst = Worst()
+    settings(max_examples=n_examples, deadline=None)(build(worst))()
+    record_property(f"{label}_systems", worst.n)
+    for name, r in worst.ratios.items():
+        record_property(f"{label}_{name}_worst_ratio", r)
+    text = ", ".join(f"{name} {r:.3g}" for name, r in worst.ratios.items())
+    print(f"\n{label}: {worst.n} random systems, worst measured/bound: {text}")
+    return worst
+
+
+def _state(task, m, rng, batch: int, scale: float = 1.0) -> closed_loop.LoopState:
+    """Random plant, observer and model states (filters are absent)."""
+    s = closed_loop.initial_state(task, POLICY, m, np.zeros((task.plant.sizes[0], batch)))
+    return closed_loop.LoopState(x=scale * rng.standard_normal(s.x.shape),
+                                 xhat=scale * rng.standard_normal(s.xhat.shape), s2=s.s2,
+                                 q=scale * rng.standard_normal(s.q.shape), s1=s.s1)
+
+
+def _noise(task, rng, horizon: int, batch: int, scale: float = 1.0):
+    nx, nu, nw, ny = task.plant.sizes
+    return (scale * rng.standard_normal((horizon, nw, batch)),
+            scale * rng.standard_normal((horizon, ny, batch)))
+
+
+def _draw_lti(sizes, seed, kind, gamma=2.0):
+    nx, nu, ny, nq, nv = sizes
+    rng = np.random.default_rng(seed)
+    lti = rs.lti_system(rng, nx, nu, ny)
+    p = rs.random_ren(rng, kind, ny, nu, nq, nv, gamma=gamma,
+                      alpha_bar=rng.uniform(0.5, 0.95))
+    return rng, lti, p
+
+
+LTI_SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),
+                      st.integers(1, 4), st.integers(1, 6))
+
+
+# ---------------------------------------------------------------------------------
+# Theorem 1, part 1: contraction
+# ---------------------------------------------------------------------------------
+
+def _thm1_contraction(worst: Worst, horizon: int = 300):
+    @given(sizes=LTI_SIZES, seed=SEEDS, kind=KINDS)
+    def prop(sizes, seed, kind):
+        rng, lti, p = _draw_lti(sizes, seed, kind)
+        qb = analysis.ren_bounds(p)
+        cert = lti.contraction_certificate(qb)
+        m = models.prepare(p)[0]
+        sa, sb = _state(lti.task, m, rng, 3), _state(lti.task, m, rng, 3)
+        W, V = _noise(lti.task, rng, horizon, 3)
+        rec_a, rec_b = analysis.record_pair(lti.task, POLICY, m, sa, sb, W, V, prepared=True)
+        dist = np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)             # (T + 1, 3)
+        t = np.arange(horizon + 1)[:, None]
+        floor = 1e-12 * max(1.0, np.max(np.abs(rec_a.chi)))               # rounding
+        # Definition 1 with the cascade certificate: |dchi_t| <= beta rho^t |dchi_0|
+        bound = cert.beta * cert.rho ** t * dist[0] + floor
+        ratio = np.max(dist[1:] / bound[1:])          # t = 0 holds trivially (beta >= 1)
+        assert ratio <= 1.0, (ratio, cert)
+        # and the measured asymptotic rate is at most the certified one
+        alpha_hat, _ = analysis.contraction_estimate(dist)
+        assert np.all(alpha_hat <= cert.rho), (alpha_hat, cert.rho)
+        worst.add(envelope=ratio, rate=float(np.max(alpha_hat)) / cert.rho)
+    return prop
+
+
+def test_thm1_lti_closed_loop_contracts(record_property):
+    """Thm 1.1: LTI plant, LQG base, any contracting (Lipschitz) REN Q: the closed loop
+    (x, xhat, q) contracts: |dchi_t| <= beta rho^t |dchi_0| (certified cascade
+    xtilde -> q -> xhat), and the fitted rate alpha_hat <= rho."""
+    _run(record_property, _thm1_contraction, FAST, "thm1_contraction")
+
+
+@pytest.mark.slow
+def test_thm1_lti_closed_loop_contracts_slow(record_property):
+    _run(record_property, _thm1_contraction, SLOW, "thm1_contraction")
+
+
+# ---------------------------------------------------------------------------------
+# Theorem 1, part 1 and Theorem 5: a Lipschitz bound that does not grow with T
+# ---------------------------------------------------------------------------------
+
+def _attack(task, m, rng, horizon, pairs=3, iterations=20, **kw):
+    """Best incremental gain over random starting pairs from random equal states."""
+    s0 = _state(task, m, rng, pairs)
+    Wa, Va = _noise(task, rng, horizon, pairs)
+    Wb, Vb = _noise(task, rng, horizon, pairs)
+    Wb, Vb = Wa + 0.5 * Wb, Va + 0.5 * Vb
+    res = analysis.gain_attack(task, POLICY, m, s0, Wa, Va, Wb, Vb, iterations=iterations,
+                               prepared=True, **kw)
+    return float(np.max(res.gain))
+
+
+def _thm1_gain(worst: Worst, horizon: int = 25):
+    @given(sizes=LTI_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]))
+    def prop(sizes, seed, gamma):
+        rng, lti, p = _draw_lti(sizes, seed, "lipschitz", gamma)
+        bound = lti.lipschitz_bound(analysis.ren_bounds(p).gamma)
+        m = models.prepare(p)[0]
+        g_short = _attack(lti.task, m, rng, horizon)
+        g_long = _attack(lti.task, m, rng, 4 * horizon)
+        # the certified gamma_cl holds at both horizons: it does not grow with T
+        assert g_short <= bound and g_long <= bound, (g_short, g_long, bound)
+        worst.add(gain_T=g_short / bound, gain_4T=g_long / bound,
+                  growth_4T_over_T=g_long / g_short)
+    return prop
+
+
+def test_thm1_thm5_lti_gain_does_not_grow(record_property):
+    """Thm 1.1 / Thm 5: (w, v) -> z = [x; u] is Lipschitz with the horizon-free bound
+    gamma_cl = |G_zd| + |G_zu| gamma_Q |T_yd| (H-inf norms, gamma_Q the REN's certified
+    bound); the gradient attack (our adjoint) at horizons T and 4T stays below it."""
+    _run(record_property, _thm1_gain, FAST_GAIN, "thm1_gain")
+
+
+@pytest.mark.slow
+def test_thm1_thm5_lti_gain_does_not_grow_slow(record_property):
+    _run(record_property, _thm1_gain, SLOW_GAIN, "thm1_gain")
+
+
+def _destabilised(p: ren.DirectREN, radius: float = 1.1) -> ren.PreparedREN:
+    """The REN's explicit model with A rescaled to spectral radius ``radius`` > 1:
+    no longer contracting (a Youla parameter outside the class of Theorem 1)."""
+    e, _ = ren.direct_to_explicit(p)
+    A = e.A * radius / np.max(np.abs(np.linalg.eigvals(e.A)))
+    return ren.prepare(dataclasses.replace(e, A=A))
+
+
+def test_destabilising_q_gain_grows():
+    """Contrast: with an unstable Q the same attack finds a gain that grows with T (at
+    least 4x from T to 4T here), and exceeds the bound the stable Q would have; so the
+    horizon test above can fail."""
+    rng, lti, p = _draw_lti((3, 1, 2, 2, 4), 7, "lipschitz", 2.0)
+    bound = lti.lipschitz_bound(analysis.ren_bounds(p).gamma)
+    m = _destabilised(p)
+    g_short = _attack(lti.task, m, rng, 25, iterations=5)
+    g_long = _attack(lti.task, m, rng, 100, iterations=5)
+    print(f"\nunstable Q: gain(T) = {g_short:.3g}, gain(4T) = {g_long:.3g}, "
+          f"stable-Q bound {bound:.3g}")
+    assert g_long >= 4.0 * g_short and g_long > bound
+
+
+# ---------------------------------------------------------------------------------
+# Proposition 1: the innovations do not depend on Q
+# ---------------------------------------------------------------------------------
+
+def _innovations(task, p, state0, W, V):
+    """ytilde_t = y_t - C_o xhat_t along a rollout, (T, ny, B)."""
+    return analysis.record(task, POLICY, p, state0, W, V).ytilde
+
+
+def _two_qs(rng, n_in, n_out, nq, nv):
+    """Two unrelated Youla parameters: a contracting REN and a gamma = 20 REN."""
+    return (rs.random_ren(rng, "contracting", n_in, n_out, nq, nv),
+            rs.random_ren(rng, "lipschitz", n_in, n_out, nq + 1, nv, gamma=20.0))
+
+
+def _with_xhat(task, p, x0, xhat0):
+    s = closed_loop.initial_state(task, POLICY, models.prepare(p)[0], x0)
+    return dataclasses.replace(s, xhat=xhat0)
+
+
+def _rel(a, b, *scales):
+    """max|a - b| in units of 1e-12 max(1, max|scales|): <= 1 means 'equal to 1e-12'."""
+    scale = max([1.0] + [float(np.max(np.abs(s))) for s in scales])
+    return float(np.max(np.abs(a - b))) / (1e-12 * scale)
+
+
+def _prop1(worst: Worst, horizon: int = 60):
+    @given(sizes=LTI_SIZES, seed=SEEDS)
+    def prop(sizes, seed):
+        nx, nu, ny, nq, nv = sizes
+        rng = np.random.default_rng(seed)
+
+        # LTI (Thm 1 setting): ytilde = C xtilde + v with xtilde+ = (A - LC) xtilde + w - L v
+        lti = rs.lti_system(rng, nx, nu, ny)
+        x0, xhat0 = rng.standard_normal((2, nx, 2))
+        W, V = _noise(lti.task, rng, horizon, 2)
+        rec = [analysis.record(lti.task, POLICY, Q, _with_xhat(lti.task, Q, x0, xhat0), W, V)
+               for Q in _two_qs(rng, ny, nu, nq, nv)]
+        r_lti = _rel(rec[0].ytilde, rec[1].ytilde, rec[0].x, rec[1].x)
+        assert np.max(np.abs(rec[0].u - rec[1].u)) > 1e-6      # the Qs do act differently
+
+        # state feedback (Thm 2 setting): ytilde_t = w_{t-1}, ytilde_0 = x_0 (xhat_0 = 0)
+        sf = rs.state_feedback_system(rng, nx, nu)
+        W, _ = _noise(sf.task, rng, horizon, 2)
+        V = np.zeros((horizon, nx, 2))
+        rec = [analysis.record(sf.task, POLICY, Q, _with_xhat(sf.task, Q, x0, 0 * x0), W, V)
+               for Q in _two_qs(rng, nx, nu, nq, nv)]
+        r_sf = max(_rel(rec[0].ytilde, rec[1].ytilde, rec[0].x, rec[1].x),
+                   _rel(rec[0].ytilde[1:], W[:-1], rec[0].x),
+                   _rel(rec[0].ytilde[0], x0, x0))
+
+        # no uncertainty (Cor 1 setting): d = 0, xhat_0 = x_0 gives ytilde = 0
+        po = rs.partially_observed_system(rng, nx, nu, ny)
+        W, V = np.zeros((horizon, nx, 2)), np.zeros((horizon, ny, 2))
+        rec = [analysis.record(po.task, POLICY, Q, _with_xhat(po.task, Q, x0, x0), W, V)
+               for Q in _two_qs(rng, ny, nu, nq, nv)]
+        r_po = max(_rel(r.ytilde, 0.0, r.x) for r in rec)
+
+        assert max(r_lti, r_sf, r_po) <= 1.0, (r_lti, r_sf, r_po)
+        worst.add(lti=r_lti, state_feedback=r_sf, no_uncertainty=r_po)
+    return prop
+
+
+def test_prop1_innovations_do_not_depend_on_q(record_property):
+    """Prop 1: in the LTI, state-feedback and no-uncertainty settings the innovations are
+    the output of a system T: (eta, d) -> ytilde that Q does not enter. Two unrelated Qs
+    (their controls differ), same noise and initial state: the innovation sequences agree
+    to 1e-12 (relative to the state size); with state feedback ytilde_t = w_{t-1}, and
+    with d = 0, xtilde_0 = 0 they vanish."""
+    _run(record_property, _prop1, FAST, "prop1")
+
+
+@pytest.mark.slow
+def test_prop1_innovations_do_not_depend_on_q_slow(record_property):
+    _run(record_property, _prop1, SLOW, "prop1")
+
+
+def test_prop1_contrast_coupled_innovations():
+    """Contrast: in Example 1 (nonlinear, partially observed, w != 0) the innovations do
+    depend on Q: switching Q off changes them by O(1), so the 1e-12 test above can fail."""
+    task = example1.task()
+    state0 = closed_loop.LoopState(x=np.array([[-1.0]]), xhat=np.array([[0.0]]),
+                                   s2=np.zeros((0, 1)), q=np.zeros((0, 1)), s1=np.zeros((0, 1)))
+    W = np.full((24, 1, 1), 2.0)
+    V = np.zeros_like(W)
+    Y = [analysis.record(task, POLICY, Q, state0, W, V, prepared=True).ytilde
+         for Q in (example1.youla_map(), models.zero_map())]
+    diff = float(np.max(np.abs(Y[0] - Y[1])))
+    print(f"\nExample 1: max |ytilde(Q) - ytilde(0)| = {diff:.3g}")
+    assert diff > 0.1

@@ -1,0 +1,729 @@
+"""Empirical incremental-stability tests on closed loops, and the paper's bound constants.
+
+The theory of the paper (main.tex Secs. II-V, proofs.tex) is stated for two closed-loop
+trajectories: the same inputs and different initial states (contraction, Definition 1
+``dfn:contraction``; d-tube contraction, Definition 5 ``dfn:dtube``), or equal initial
+states and different inputs (Lipschitz bounds, Definition 3 ``dfn:lipschitz``). This
+module measures both on any :class:`youla_ref.closed_loop.Task`, and assembles the
+constants of the bounds the paper proves, so that tests and tutorials can compare the
+two.
+
+Measurements (forward and adjoint through our own closed loop)
+
+========================= ==========================================================
+function                  what it measures
+========================= ==========================================================
+``record``                full closed-loop state chi_t = [x; xhat; s2; q; s1] over time
+``trajectory_distance``   |chi^a_t - chi^b_t|, same (w, v), two initial states
+``contraction_estimate``  (alpha_hat, kappa_hat) with |dchi_t| <= kappa alpha^t |dchi_0|
+``incremental_gain``      ||z^a - z^b||_T / ||d^a - d^b||_T, z = [x; u], d = [w; v]
+``gain_attack``           gradient ascent of that ratio on the input pair, using
+                          ``rollout_noise_vjp`` (our BPTT with the noise cotangents)
+``dtube_check``           Definition 5: |dchi_t| against kappa alpha^t + gamma1 ||d||_{t-1,inf}
+========================= ==========================================================
+
+Certificates and constants
+
+========================= ==========================================================
+``ren_bounds``            rate, Lipschitz and gain constants of a REN from its LMI
+                          certificate (P, Lambda), in the metric |q|_P = sqrt(q^T P q)
+``cascade_certificate``   (rho, beta) of a cascade of contracting blocks (weighted
+                          sum of block metrics), the composition used in every proof
+``lemma1_constants``      (rho, tau) of Lemma 1 ``lem:additive-d`` (proofs.tex)
+``lemma1_bound``          the right-hand side of eq. (exp-conv-dist1)
+``observer_error_bound``  the right-hand side of eq. ``eqn:obsv-err-bound``
+``hinf_norm``             H-infinity norm of a discrete LTI system (python-control)
+========================= ==========================================================
+
+Symbols (B = batch, T = horizon; signals are columns, trajectories time-first)
+
+========== ================ =========================================== ==================
+symbol     shape            meaning                                     paper
+========== ================ =========================================== ==================
+chi        (T + 1, n, B)    stacked closed-loop state                   chi_t, Sec. V-B
+d          (T, nw + ny, B)  unknown inputs [w; v]                       eqn:system
+z          (T, nx + nu, B)  performance output [x; u]                   eqn:system
+W, V       (T, nw, B),      process and measurement noise               w_t, v_t
+           (T, ny, B)
+alpha      ()               contraction rate                            dfn:contraction
+kappa,beta ()               overshoot                                   dfn:contraction
+gamma1     ()               tube radius per unit ||d||_inf              eqn:tube-contraction
+========== ================ =========================================== ==================
+
+The known input eta of the paper has no channel in :mod:`youla_ref.closed_loop` (no
+experiment uses one), so every input pair here is d = (w, v) only.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Sequence
+
+import numpy as np
+
+from . import blocks, closed_loop, models, ren
+from .blocks import T
+
+__all__ = ["Record", "record", "stack_state", "record_pair", "trajectory_distance",
+           "contraction_estimate", "noise_norm", "PairDistanceCost", "pair_rollout",
+           "rollout_noise_vjp", "incremental_gain", "GainAttack", "gain_attack",
+           "DTubeCheck", "dtube_check", "running_sup", "RENBounds", "ren_bounds",
+           "Cascade", "cascade_certificate", "lemma1_constants", "lemma1_bound",
+           "observer_error_bound", "hinf_norm", "sym_sqrt"]
+
+
+# ---------------------------------------------------------------------------------
+# Forward records of the full closed-loop state
+# ---------------------------------------------------------------------------------
+
+class Record(NamedTuple):
+    """A forward rollout with every state kept (time-first).
+
+    chi (T + 1, n, B) is the stacked LoopState [x; xhat; s2; q; s1]; the other fields
+    are its parts and the step signals.
+    """
+
+    chi: np.ndarray      # (T + 1, n, B)
+    x: np.ndarray        # (T + 1, nx, B)
+    xhat: np.ndarray     # (T + 1, nxo, B)
+    q: np.ndarray        # (T + 1, nq, B)
+    u: np.ndarray        # (T, nu, B)
+    y: np.ndarray        # (T, ny, B)
+    ytilde: np.ndarray   # (T, ny, B) innovations y - C_o xhat (eqn:innovations)
+
+
+def stack_state(state: closed_loop.LoopState) -> np.ndarray:
+    """chi = [x; xhat; s2; q; s1], shape (n, B): the closed-loop state as one column."""
+    return np.concatenate([state.x, state.xhat, state.s2, state.q, state.s1], axis=-2)
+
+
+def _evaluable(theta: Any, prepared: bool) -> Any:
+    return theta if prepared else models.prepare(theta)[0]
+
+
+def record(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
+           state0: closed_loop.LoopState, W: np.ndarray, V: np.ndarray,
+           prepared: bool = False) -> Record:
+    """Forward rollout with :func:`closed_loop.step`, keeping every state.
+
+    :func:`closed_loop.simulate` keeps x and xhat only; the contraction tests need the
+    learned model's state q as well, which is part of the closed-loop state.
+
+    Parameters
+    ----------
+    theta : trainable parameters (prepared here) or, with ``prepared=True``, an
+        evaluable model (e.g. a :class:`models.StaticMap` or an ExplicitREN)
+    state0 : LoopState with batch B
+    W, V : (T, nw, B), (T, ny, B)
+    """
+    m = _evaluable(theta, prepared)
+    horizon = W.shape[0]
+    state = state0
+    chi, x, xhat, q = [stack_state(state)], [state.x], [state.xhat], [state.q]
+    u, y, ytilde = [], [], []
+    for t in range(horizon):
+        state, sig, _ = closed_loop.step(task, policy, m, state, W[t], V[t])
+        chi.append(stack_state(state))
+        x.append(state.x)
+        xhat.append(state.xhat)
+        q.append(state.q)
+        u.append(sig.u)
+        y.append(sig.y)
+        ytilde.append(sig.ytilde)
+    return Record(*(np.stack(a) for a in (chi, x, xhat, q, u, y, ytilde)))
+
+
+def _cat_states(a: closed_loop.LoopState, b: closed_loop.LoopState) -> closed_loop.LoopState:
+    """Two LoopStates side by side along the batch: columns [a | b]."""
+    return closed_loop.LoopState(*(np.concatenate([getattr(a, f.name), getattr(b, f.name)],
+                                                  axis=-1)
+                                   for f in dataclasses.fields(closed_loop.LoopState)))
+
+
+def _split(rec: Record, batch: int) -> tuple[Record, Record]:
+    return (Record(*(a[..., :batch] for a in rec)), Record(*(a[..., batch:] for a in rec)))
+
+
+def record_pair(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
+                state_a: closed_loop.LoopState, state_b: closed_loop.LoopState,
+                W: np.ndarray, V: np.ndarray, prepared: bool = False
+                ) -> tuple[Record, Record]:
+    """Records of two trajectories under the same inputs (one rollout, 2B columns).
+
+    state_a, state_b : LoopStates with batch B; W (T, nw, B), V (T, ny, B) shared.
+    """
+    batch = state_a.x.shape[-1]
+    rec = record(task, policy, theta, _cat_states(state_a, state_b),
+                 np.concatenate([W, W], axis=-1), np.concatenate([V, V], axis=-1), prepared)
+    return _split(rec, batch)
+
+
+def trajectory_distance(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
+                        state_a: closed_loop.LoopState, state_b: closed_loop.LoopState,
+                        W: np.ndarray, V: np.ndarray, prepared: bool = False) -> np.ndarray:
+    """|chi^a_t - chi^b_t| for t = 0..T: two closed-loop trajectories, same (w, v).
+
+    chi = [x; xhat; s2; q; s1] is the whole plant-plus-controller state (Definition 1,
+    ``dfn:contraction``, applied to the closed loop with input (w, v)).
+
+    Returns
+    -------
+    distances : (T + 1, B) Euclidean distances per time and batch column
+    """
+    rec_a, rec_b = record_pair(task, policy, theta, state_a, state_b, W, V, prepared)
+    return np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)
+
+
+def contraction_estimate(distances: np.ndarray, floor: float = 1e-10
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Rate and overshoot of |dchi_t| <= kappa alpha^t |dchi_0| from measured distances.
+
+    alpha_hat is exp(slope) of a least-squares line through log |dchi_t| over the second
+    half of the samples that are still above ``floor * |dchi_0|`` (below that the
+    distance is rounding noise, and the first half holds the transient). kappa_hat is
+    then the smallest overshoot that makes the envelope hold on every sample:
+    kappa_hat = max_t |dchi_t| / (|dchi_0| alpha_hat^t) >= 1. A non-contracting pair
+    gives alpha_hat >= 1.
+
+    Parameters
+    ----------
+    distances : (T + 1,) or (T + 1, B), with |dchi_0| > 0
+
+    Returns
+    -------
+    alpha_hat, kappa_hat : () or (B,), as the input
+    """
+    d = np.asarray(distances, dtype=np.float64)
+    one = d.ndim == 1
+    d = d[:, None] if one else d
+    if np.any(d[0] <= 0):
+        raise ValueError("contraction_estimate needs |dchi_0| > 0 in every column")
+    alpha = np.empty(d.shape[1])
+    kappa = np.empty(d.shape[1])
+    for j in range(d.shape[1]):
+        rel = d[:, j] / d[0, j]
+        below = np.flatnonzero(rel <= floor)
+        n_valid = below[0] if below.size else rel.size    # samples before rounding noise
+        t = np.arange(n_valid)
+        if n_valid >= 4:
+            start = n_valid // 2
+            slope = np.polyfit(t[start:], np.log(rel[start:n_valid]), 1)[0]
+        else:
+            # reached the floor within 3 steps: the rate is at most floor^(1/n)
+            slope = np.log(max(rel[min(n_valid, rel.size - 1)], 1e-300)) / max(n_valid, 1)
+        alpha[j] = np.exp(slope)
+        kappa[j] = np.max(rel[:n_valid] / alpha[j] ** t) if n_valid else 1.0
+    return (alpha[0], kappa[0]) if one else (alpha, kappa)
+
+
+def noise_norm(W: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """|d_t| = sqrt(|w_t|^2 + |v_t|^2), shape (T, B), for W (T, nw, B), V (T, ny, B)."""
+    return np.sqrt(np.sum(W ** 2, axis=-2) + np.sum(V ** 2, axis=-2))
+
+
+# ---------------------------------------------------------------------------------
+# The pair objective ||z^a - z^b||^2 and its adjoint with respect to the noise
+# ---------------------------------------------------------------------------------
+
+class PairCostCache(NamedTuple):
+    dx: np.ndarray   # (nx, P) x^a - x^b
+    du: np.ndarray   # (nu, P) u^a - u^b
+
+
+@dataclass(frozen=True)
+class PairDistanceCost:
+    """Stage "cost" g = |x^a - x^b|^2 + |u^a - u^b|^2 = |z^a_t - z^b_t|^2 of a pair.
+
+    The batch holds P pairs as columns [a_1..a_P | b_1..b_P]; g is that squared
+    distance on the a-columns and 0 on the b-columns. Put in place of a task's cost, it
+    turns the closed-loop rollout into the incremental objective, and the closed-loop
+    adjoint into its gradient (the b-columns receive the opposite cotangent).
+    """
+
+    def stage(self, x: np.ndarray, u: np.ndarray):
+        """g (2P,). x (nx, 2P), u (nu, 2P)."""
+        P = x.shape[-1] // 2
+        dx = x[..., :P] - x[..., P:]
+        du = u[..., :P] - u[..., P:]
+        g = np.zeros(x.shape[:-2] + (2 * P,))
+        g[..., :P] = np.sum(dx ** 2, axis=-2) + np.sum(du ** 2, axis=-2)
+        return g, PairCostCache(dx, du)
+
+    def stage_vjp(self, g_bar: np.ndarray, cache: PairCostCache):
+        """(x_bar, u_bar): +2 g_bar dz on the a-columns, -2 g_bar dz on the b-columns."""
+        P = cache.dx.shape[-1]
+        gb = g_bar[..., None, :P]                          # only a-columns carry g
+        x_bar_a = 2.0 * gb * cache.dx
+        u_bar_a = 2.0 * gb * cache.du
+        return (np.concatenate([x_bar_a, -x_bar_a], axis=-1),
+                np.concatenate([u_bar_a, -u_bar_a], axis=-1))
+
+
+def pair_rollout(task: closed_loop.Task, policy: closed_loop.Policy, m: Any,
+                 state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
+                 Wb: np.ndarray, Vb: np.ndarray):
+    """Rollout of P pairs from the same initial states under inputs (d^a, d^b).
+
+    state0 : LoopState with batch P (both members of pair j start from column j)
+    Wa, Wb : (T, nw, P); Va, Vb : (T, ny, P)
+
+    Returns
+    -------
+    S_z : (P,) sum_t |z^a_t - z^b_t|^2 over t = 0..T-1 (z = [x; u])
+    cache : closed_loop.RolloutCache, for :func:`rollout_noise_vjp`
+    """
+    pair_task = dataclasses.replace(task, cost=PairDistanceCost())
+    P = state0.x.shape[-1]
+    G, _, cache = closed_loop.rollout(pair_task, policy, m, _cat_states(state0, state0),
+                                      np.concatenate([Wa, Wb], axis=-1),
+                                      np.concatenate([Va, Vb], axis=-1))
+    return G[:, :P].sum(axis=0), cache
+
+
+def rollout_noise_vjp(G_bar: np.ndarray, cache: closed_loop.RolloutCache):
+    """BPTT of :func:`closed_loop.rollout` with respect to the noise sequences.
+
+    Adjoint recursion (lambda_t the LoopState cotangent at step t):
+
+        lambda_T = 0,
+        (lambda_t, _, (W_bar_t, V_bar_t)) = closed_loop.step_vjp(lambda_{t+1}, G_bar_t, cache_t),
+        t = T-1, ..., 0.
+
+    Parameters
+    ----------
+    G_bar : (T, B) cotangent of the stage costs
+    cache : from :func:`closed_loop.rollout` (or :func:`pair_rollout`)
+
+    Returns
+    -------
+    W_bar : (T, nw, B), V_bar : (T, ny, B), state0_bar : LoopState
+    """
+    task, policy, m, steps, state0 = cache
+    lam = closed_loop.LoopState(*(np.zeros_like(getattr(state0, f.name))
+                                  for f in dataclasses.fields(closed_loop.LoopState)))
+    W_bar, V_bar = [None] * len(steps), [None] * len(steps)
+    for t in reversed(range(len(steps))):
+        lam, _, (W_bar[t], V_bar[t]) = closed_loop.step_vjp(task, policy, m, lam, G_bar[t],
+                                                           steps[t])
+    return np.stack(W_bar), np.stack(V_bar), lam
+
+
+def _sq(A: np.ndarray) -> np.ndarray:
+    """Sum of squares over time and signal axes: (T, n, P) -> (P,)."""
+    return np.sum(A ** 2, axis=(0, 1))
+
+
+def incremental_gain(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
+                     state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
+                     Wb: np.ndarray, Vb: np.ndarray, prepared: bool = False) -> np.ndarray:
+    """||z^a - z^b||_T / ||d^a - d^b||_T from equal initial states (Definition 3).
+
+    z_t = [x_t; u_t] and d_t = [w_t; v_t] for t = 0..T-1 (eqn:system). With d^b = 0
+    from the origin (an equilibrium) it is the finite-gain ratio ||z||/||d||
+    (Definition 4, ``dfn:l2-stability``).
+
+    Parameters
+    ----------
+    state0 : LoopState with batch P, the common initial state of each pair
+    Wa, Wb : (T, nw, P); Va, Vb : (T, ny, P)
+
+    Returns
+    -------
+    gain : (P,)
+    """
+    m = _evaluable(theta, prepared)
+    S_z, _ = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb)
+    S_d = _sq(Wa - Wb) + _sq(Va - Vb)
+    return np.sqrt(S_z / S_d)
+
+
+class GainAttack(NamedTuple):
+    """Result of :func:`gain_attack`: the best ratio per pair and its inputs."""
+
+    gain: np.ndarray       # (P,)
+    Wa: np.ndarray         # (T, nw, P)
+    Va: np.ndarray         # (T, ny, P)
+    Wb: np.ndarray
+    Vb: np.ndarray
+    history: np.ndarray    # (iterations + 1, P) best ratio after each iteration
+
+
+def _ratio_and_grad(task, policy, m, state0, d, attack_w, attack_v, fix_b):
+    """R = S_z / S_d per pair and dR/d(Wa, Va, Wb, Vb) (masked to the attacked parts)."""
+    Wa, Va, Wb, Vb = d
+    S_z, cache = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb)
+    dW, dV = Wa - Wb, Va - Vb
+    S_d = _sq(dW) + _sq(dV)
+    R = S_z / S_d
+    P = S_z.shape[0]
+    G_bar = np.zeros((Wa.shape[0], 2 * P))
+    G_bar[:, :P] = 1.0 / S_d                          # dR/dS_z = 1 / S_d
+    W_bar, V_bar, _ = rollout_noise_vjp(G_bar, cache)
+    # R = S_z / S_d: the S_d part is -R / S_d * dS_d, dS_d/d(a) = 2 d(a-b) = -dS_d/d(b)
+    c = R / S_d
+    grads = [W_bar[..., :P] - 2 * c * dW, V_bar[..., :P] - 2 * c * dV,
+             W_bar[..., P:] + 2 * c * dW, V_bar[..., P:] + 2 * c * dV]
+    grads = [g if k else np.zeros_like(g)
+             for g, k in zip(grads, _attacked(attack_w, attack_v, fix_b))]
+    return R, grads
+
+
+def _attacked(attack_w: bool, attack_v: bool, fix_b: bool) -> list[bool]:
+    """Which of (Wa, Va, Wb, Vb) the attack moves."""
+    return [attack_w, attack_v, attack_w and not fix_b, attack_v and not fix_b]
+
+
+def gain_attack(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
+                state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
+                Wb: np.ndarray, Vb: np.ndarray, iterations: int = 20,
+                step_size: float = 0.3, attack_w: bool = True, attack_v: bool = True,
+                fix_b: bool = False, prepared: bool = False) -> GainAttack:
+    """Maximise ||z^a - z^b||_T / ||d^a - d^b||_T over the input pair by gradient ascent.
+
+    Each pair takes normalised steps d <- d + lr |d| g/|g| on its attacked inputs (the
+    gradient of R = ||dz||^2/||dd||^2 from :func:`rollout_noise_vjp`, i.e. our own
+    closed-loop adjoint, not finite differences), with a per-pair step that grows by
+    1.5 after an accepted step and halves after a rejected one (so the ratio never
+    decreases). The returned ratio is a *lower* bound on the true incremental gain.
+
+    Parameters
+    ----------
+    state0 : LoopState with batch P (common initial state of each pair)
+    Wa, Va, Wb, Vb : initial input pairs, (T, nw, P), (T, ny, P); d^a != d^b
+    attack_w, attack_v : which channels are optimised (e.g. attack_v=False when v = 0,
+        the state-feedback case)
+    fix_b : keep d^b fixed (finite gain: d^b = 0 from the origin)
+
+    Returns
+    -------
+    GainAttack with the best gain per pair (not squared) and its inputs
+    """
+    m = _evaluable(theta, prepared)
+    d = [np.array(a, dtype=np.float64) for a in (Wa, Va, Wb, Vb)]
+    keep = _attacked(attack_w, attack_v, fix_b)
+    if not any(keep):
+        raise ValueError("gain_attack has nothing to attack (attack_w = attack_v = False)")
+    R, grads = _ratio_and_grad(task, policy, m, state0, d, attack_w, attack_v, fix_b)
+    lr = np.full(R.shape, float(step_size))
+    history = [np.sqrt(R)]
+    for _ in range(iterations):
+        g_norm = np.sqrt(sum(_sq(g) for g in grads))                       # (P,)
+        d_norm = np.sqrt(sum(_sq(a) for a, k in zip(d, keep) if k))
+        scale = lr * np.maximum(d_norm, 1e-12) / np.maximum(g_norm, 1e-300)
+        trial = [a + scale * g for a, g in zip(d, grads)]
+        R_new, grads_new = _ratio_and_grad(task, policy, m, state0, trial, attack_w,
+                                           attack_v, fix_b)
+        better = R_new > R
+        d = [np.where(better, t, a) for t, a in zip(trial, d)]
+        grads = [np.where(better, gn, g) for gn, g in zip(grads_new, grads)]
+        R = np.where(better, R_new, R)
+        lr = np.where(better, 1.5 * lr, 0.5 * lr)
+        history.append(np.sqrt(R))
+    return GainAttack(np.sqrt(R), *d, np.stack(history))
+
+
+# ---------------------------------------------------------------------------------
+# Definition 5: the d-tube test
+# ---------------------------------------------------------------------------------
+
+def running_sup(d_norm: np.ndarray) -> np.ndarray:
+    """||d||_{t-1,inf} for t = 0..T from |d_t| (T, ...), with ||d||_{-1,inf} := 0.
+
+    Returns an array of shape (T + 1, ...).
+    """
+    d_norm = np.asarray(d_norm, dtype=np.float64)
+    out = np.zeros((d_norm.shape[0] + 1,) + d_norm.shape[1:])
+    out[1:] = np.maximum.accumulate(d_norm, axis=0)
+    return out
+
+
+class DTubeCheck(NamedTuple):
+    """Worst case of |dchi_t| <= bound_t = kappa alpha^t + gamma1 ||d||_{t-1,inf}."""
+
+    ratio: float          # max_t |dchi_t| / bound_t (<= 1: the bound holds)
+    margin: float         # min_t (bound_t - |dchi_t|) (>= 0: the bound holds)
+    bound: np.ndarray     # (T + 1, ...) the bound itself
+
+
+def dtube_check(distances: np.ndarray, d_norm: np.ndarray, kappa: Any, alpha: float,
+                gamma1: float) -> DTubeCheck:
+    """Definition 5 (``dfn:dtube``, eq. ``eqn:tube-contraction``) on measured distances.
+
+    Parameters
+    ----------
+    distances : (T + 1,) or (T + 1, B) |chi^a_t - chi^b_t|
+    d_norm : (T,) or (T, B) |d_t| of the common unknown input
+    kappa : scalar or (B,) kappa_1(chi^a_0, chi^b_0)
+    alpha, gamma1 : rate and tube constant
+    """
+    dist = np.asarray(distances, dtype=np.float64)
+    t = np.arange(dist.shape[0]).reshape((-1,) + (1,) * (dist.ndim - 1))
+    bound = np.asarray(kappa) * float(alpha) ** t + float(gamma1) * running_sup(d_norm)
+    ratio = float(np.max(dist / np.maximum(bound, 1e-300)))
+    return DTubeCheck(ratio, float(np.min(bound - dist)), bound)
+
+
+# ---------------------------------------------------------------------------------
+# REN certificate constants
+# ---------------------------------------------------------------------------------
+
+def sym_sqrt(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P^(1/2), P^(-1/2)) of a symmetric positive definite P."""
+    lam, U = np.linalg.eigh(0.5 * (P + P.T))
+    if lam.size and lam[0] <= 0:
+        raise ValueError("sym_sqrt needs a positive definite matrix")
+    return (U * np.sqrt(lam)) @ U.T, (U / np.sqrt(lam)) @ U.T
+
+
+def _norm2(M: np.ndarray) -> float:
+    return float(np.linalg.norm(M, 2)) if M.size else 0.0
+
+
+@dataclass(frozen=True)
+class RENBounds:
+    """Incremental constants of a REN q+ = f_q(q, r), out = h_q(q, r) in |q|_P.
+
+    For any two (q, r) pairs (the neuron slopes lie in [0, 1], D11 strictly lower
+    triangular so |dw| <= N |db| entrywise with N = (I - |D11|)^-1 >= 0):
+
+    - |dq+|_P <= alpha |dq|_P                       (common r: the contraction LMI)
+    - |dq+|_P <= ... + l_r |dr|,  |dq+| <= ... + l_r_euclid |dr|   (common q)
+    - |dout| <= c_q |dq|_P + c_r |dr|
+    - ||dout||_T <= gamma ||dr||_T from equal states: the certified gamma of a
+      Lipschitz REN, else c_r + c_q l_r / (1 - alpha) (a contracting REN is Lipschitz).
+    """
+
+    P: np.ndarray
+    alpha: float
+    l_r: float
+    l_r_euclid: float
+    c_q: float
+    c_r: float
+    gamma: float
+
+    @property
+    def beta(self) -> float:
+        """Euclidean overshoot sqrt(cond P) of the contraction bound."""
+        lam = np.linalg.eigvalsh(self.P)
+        return float(np.sqrt(lam[-1] / lam[0])) if lam.size else 1.0
+
+
+def _rate(lmi, alpha_bar: float) -> float:
+    """Smallest rate a in [0, 1) with lmi(a) <= 0 (lambda_max), by bisection.
+
+    The contraction and IQC LMIs are monotone in a (they are L(1) + (1 - a^2)
+    diag(P, 0)); the model's own alpha_bar (or slightly above it, for rounding) passes.
+    """
+    def ok(a: float) -> bool:
+        return ren.lmi_max_eig(lmi(a))[0] <= 0.0
+
+    hi = alpha_bar
+    while not ok(hi):
+        hi = hi + 0.5 * (1.0 - hi)
+        if 1.0 - hi < 1e-9:
+            raise ValueError("REN certificate does not hold below rate 1")
+    lo = 0.0
+    if ok(lo):
+        return 0.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
+
+
+def ren_bounds(p: ren.DirectREN) -> RENBounds:
+    """Constants of :class:`RENBounds` from the REN's own certificate (ren.certificate).
+
+    Parameters
+    ----------
+    p : ContractingREN or LipschitzREN direct parameters (one model, no ensemble axis)
+    """
+    if p.config.ensemble is not None:
+        raise ValueError("ren_bounds takes one model (no ensemble axis)")
+    e, cache = ren.direct_to_explicit(p)
+    P, Lambda = ren.certificate(p, cache)
+    alpha = _rate(lambda a: ren.contraction_lmi(e, P, Lambda, alpha_bar=a), p.config.alpha_bar)
+    nx = e.A.shape[-1]
+    if nx:
+        Ph, Pmh = sym_sqrt(P)
+    else:
+        Ph = Pmh = np.zeros((0, 0))
+    nv = e.D11.shape[-1]
+    N = np.linalg.inv(np.eye(nv) - np.abs(e.D11)) if nv else np.zeros((0, 0))
+    n_N = _norm2(N)
+    l_w = n_N * _norm2(e.D12)                     # |dw| per |dr| at common q
+    l_r = _norm2(Ph @ e.B1) * l_w + _norm2(Ph @ e.B2)
+    l_r_euclid = _norm2(e.B1) * l_w + _norm2(e.B2)
+    c_q = _norm2(e.C2 @ Pmh) + _norm2(e.D21) * n_N * _norm2(e.C1 @ Pmh)
+    c_r = _norm2(e.D22) + _norm2(e.D21) * l_w
+    if p.config.kind == "lipschitz":
+        # The IQC certificate is sharper: L_iqc <= 0 at rate a reads, per step,
+        # |dq+|_P^2 <= a^2 |dq|_P^2 + gamma |dr|^2 - |dout|^2 / gamma, so at common q
+        # |dq+|_P <= sqrt(gamma)|dr| and |dout| <= gamma |dr|, at common r
+        # |dout| <= sqrt(gamma) a |dq|_P.
+        gamma = float(p.config.gamma)
+        a_iqc = _rate(lambda a: ren.iqc_lmi(e, P, Lambda, *ren.supply(p), alpha_bar=a),
+                      p.config.alpha_bar)
+        lam_min = float(np.linalg.eigvalsh(P)[0]) if nx else 1.0
+        l_r = min(l_r, np.sqrt(gamma))
+        l_r_euclid = min(l_r_euclid, np.sqrt(gamma / lam_min))
+        c_q = min(c_q, np.sqrt(gamma) * a_iqc)
+        c_r = min(c_r, gamma)
+    else:
+        gamma = c_r + c_q * l_r / (1.0 - alpha)
+    return RENBounds(P=P, alpha=alpha, l_r=l_r, l_r_euclid=l_r_euclid, c_q=c_q, c_r=c_r,
+                     gamma=gamma)
+
+
+# ---------------------------------------------------------------------------------
+# Cascades, Lemma 1, the observer-error bound
+# ---------------------------------------------------------------------------------
+
+class Cascade(NamedTuple):
+    """Contraction certificate of a cascade: |dzeta_t| <= beta rho^t |dzeta_0|."""
+
+    rho: float
+    beta: float
+    weights: np.ndarray    # mu_i of the norm V = sum_i mu_i |dzeta_i|_{P_i}
+
+
+def cascade_certificate(metrics: Sequence[np.ndarray], rates: Sequence[float],
+                        couplings: np.ndarray, margin: float = 0.25,
+                        coords: np.ndarray | None = None) -> Cascade:
+    """Certificate of blocks zeta_i, each contracting in |.|_{P_i} at rate alpha_i and
+    driven by the blocks upstream of it.
+
+    The update of block i moves by at most alpha_i |dzeta_i|_{P_i} + sum_{j<i} b_ij
+    |dzeta_j|_{P_j} (``couplings[i, j] = b_ij``, strictly lower triangular). With
+    rho = max_i alpha_i + margin (1 - max_i alpha_i) and weights chosen from the last
+    block up, mu_j = max(1, sum_{i>j} mu_i b_ij / (rho - alpha_j)), the norm
+    V = sum_i mu_i |dzeta_i|_{P_i} satisfies V_{t+1} <= rho V_t: the series
+    composition of contracting systems used in the proofs (Theorem 5, Lemma 1).
+
+    Parameters
+    ----------
+    metrics : P_i, (n_i, n_i) positive definite
+    rates : alpha_i in [0, 1)
+    couplings : (k, k) strictly lower triangular, b_ij >= 0
+    coords : optional invertible S (n, n) with zeta = S chi; beta is then for chi
+
+    Returns
+    -------
+    Cascade(rho, beta, weights) with |dchi_t| <= beta rho^t |dchi_0|
+    """
+    rates = np.asarray(rates, dtype=np.float64)
+    b = np.asarray(couplings, dtype=np.float64)
+    k = rates.size
+    if np.any(rates >= 1) or np.any(np.triu(b) != 0):
+        raise ValueError("cascade_certificate needs rates < 1 and strictly lower "
+                         "triangular couplings")
+    lo = np.array([np.linalg.eigvalsh(P)[0] for P in metrics])
+    hi = np.array([np.linalg.eigvalsh(P)[-1] for P in metrics])
+    # Work with P_i / lambda_min(P_i) (so |z| <= |z|_i): b_ij rescales accordingly.
+    b = b * np.sqrt(lo)[None, :] / np.sqrt(lo)[:, None]
+    hi = hi / lo
+    rho = float(rates.max() + margin * (1.0 - rates.max()))
+    mu = np.ones(k)
+    for j in reversed(range(k)):
+        need = sum(mu[i] * b[i, j] for i in range(j + 1, k)) / (rho - rates[j])
+        mu[j] = max(1.0, need)
+    # |dzeta| <= sum_i |dzeta_i| <= V / min_i mu_i = V (every mu_i >= 1, min is 1 at
+    # the last block); V <= sqrt(sum_i mu_i^2 hi_i) |dzeta| (Cauchy-Schwarz)
+    beta = np.sqrt(np.sum(mu ** 2 * hi)) / np.min(mu)
+    if coords is not None:
+        beta *= _norm2(coords) * _norm2(np.linalg.inv(coords))
+    return Cascade(rho, float(beta), mu)
+
+
+def lemma1_constants(alpha: float, eps: float, rho: float | None = None
+                     ) -> tuple[float, float]:
+    """(rho, tau) with sum_{k<t} alpha^(t-1-k) eps^k <= tau rho^t for all t (Lemma 1).
+
+    Without ``rho``: the proof's choice rho = max(alpha, eps), tau = 1/|alpha - eps|
+    when alpha != eps. With ``rho`` in (max(alpha, eps), 1), or when alpha = eps:
+    the sum is at most t m^(t-1) with m = max(alpha, eps), and
+    tau = max_t t m^(t-1) / rho^t (the proof's equal-rate case).
+    """
+    m = max(alpha, eps)
+    if rho is None and alpha != eps:
+        return m, 1.0 / abs(alpha - eps)
+    if rho is None:
+        rho = 0.5 * (1.0 + m)
+    if not (m < rho < 1.0):
+        raise ValueError(f"rho must lie in (max(alpha, eps), 1) = ({m}, 1), got {rho}")
+    if m == 0.0:
+        return rho, 1.0 / rho        # only t = 1 contributes: 1 * 0^0 / rho
+    r = m / rho
+    t_star = -1.0 / np.log(r)
+    ts = np.unique(np.maximum(1, np.array([np.floor(t_star), np.ceil(t_star)])))
+    return rho, float(np.max(ts * m ** (ts - 1) / rho ** ts))
+
+
+def lemma1_bound(t: np.ndarray, beta: float, alpha: float, dbar: float, delta: float,
+                 eps: float, dx0: Any, rho: float | None = None) -> np.ndarray:
+    """Right-hand side of eq. (exp-conv-dist1), Lemma 1 ``lem:additive-d``:
+
+        |x_t - x*_t| <= beta rho^t (|x_0 - x*_0| + delta tau) + beta dbar / (1 - alpha)
+
+    for x+ = f(x, t) + d_t contracting (beta, alpha) and |d_t| <= dbar + delta eps^t.
+    ``t`` and ``dx0`` broadcast (e.g. t (T + 1, 1) against dx0 (B,)); rho as in
+    :func:`lemma1_constants`.
+    """
+    rho, tau = lemma1_constants(alpha, eps, rho)
+    t = np.asarray(t, dtype=np.float64)
+    return beta * rho ** t * (dx0 + delta * tau) + beta * dbar / (1.0 - alpha)
+
+
+def observer_error_bound(t: np.ndarray, x_tilde0: Any, d_sup: np.ndarray, alpha_o: float,
+                         beta_o: float, gamma_o: float) -> np.ndarray:
+    """Right-hand side of eq. ``eqn:obsv-err-bound``:
+
+        |xtilde_t| <= beta_o alpha_o^t |xtilde_0|
+                      + beta_o sqrt(gamma_o^2 + 1) / (1 - alpha_o) ||d||_{t-1,inf}
+
+    Parameters
+    ----------
+    t : (T + 1,) times; x_tilde0 : () or (B,) |xtilde_0|; d_sup : (T + 1,) or
+        (T + 1, B) ||d||_{t-1,inf} (see :func:`running_sup`)
+    alpha_o, beta_o : observer contraction rate and overshoot
+    gamma_o : Lipschitz bound of the observer update with respect to y
+    """
+    t = np.asarray(t, dtype=np.float64).reshape((-1,) + (1,) * (np.ndim(d_sup) - 1))
+    return (beta_o * alpha_o ** t * np.asarray(x_tilde0)
+            + beta_o * np.sqrt(gamma_o ** 2 + 1.0) / (1.0 - alpha_o) * d_sup)
+
+
+# ---------------------------------------------------------------------------------
+# H-infinity norms (python-control)
+# ---------------------------------------------------------------------------------
+
+def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
+              n_grid: int = 256) -> float:
+    """H-infinity norm (= l2 gain) of the stable discrete system (A, B, C, D), dt = 1.
+
+    Computed with ``control.system_norm(..., 'inf', method='scipy')`` on a square-padded
+    copy (that routine sizes its identity by the number of outputs, so a non-square D
+    fails; zero inputs or outputs do not change the norm). Its bisection result is
+    raised by its relative tolerance, and never returned below the largest singular
+    value on a frequency grid (a lower bound), so the value is safe as an upper bound.
+    """
+    import control
+
+    A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=np.float64)) for M in (A, B, C, D))
+    if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+        raise ValueError("hinf_norm needs a stable A")
+    p, m = D.shape
+    if p > m:
+        B = np.hstack([B, np.zeros((B.shape[0], p - m))])
+        D = np.hstack([D, np.zeros((p, p - m))])
+    elif m > p:
+        C = np.vstack([C, np.zeros((m - p, C.shape[1]))])
+        D = np.vstack([D, np.zeros((m - p, m))])
+    tol = 1e-7
+    value = float(control.system_norm(control.ss(A, B, C, D, True), "inf", tol=tol,
+                                      method="scipy")) * (1.0 + 10 * tol)
+    omega = np.linspace(0.0, np.pi, n_grid)
+    n = A.shape[0]
+    grid = max(_norm2(C @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - A, B) + D)
+               for w in omega)
+    return max(value, grid)

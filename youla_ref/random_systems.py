@@ -1,0 +1,661 @@
+"""Seeded random plants that satisfy the paper's assumptions, with their certificates.
+
+Three families, one per setting of the paper's theory (main.tex Secs. IV-V), each
+returned as a :class:`youla_ref.closed_loop.Task` (plant, observer and base controller
+blocks with step/step_vjp) together with the constants that the proofs need:
+
+=========================== ====================================== =====================
+generator                   plant / observer / base controller     assumptions it meets
+=========================== ====================================== =====================
+``lti_system``              x+ = A x + B u + w, y = C x + v;       Theorem 1 setting
+                            LQG: Luenberger predictor L, u = -K xhat (A - BK, A - LC stable)
+``partially_observed_``     x+ = f(x) + B u + w, y = C x + v,      A1-A4 (Secs. IV-C, V)
+``system``                  f(x) = A x + E tanh(F x); observer an
+                            exact copy of f plus L (y - C xhat);
+                            u = -K xhat
+``stable_partially_``       as above with |df/dx| < 1, K_b = 0,    A1-A4, Example 1's
+``observed_system``         L = 0 (strong nonlinearity)            structure
+``state_feedback_system``   x+ = f(x) + B u + w, y = x;            Theorem 2 setting
+                            xhat+ = f(y) + B u (one-step predictor);
+                            u = -K y
+=========================== ====================================== =====================
+
+Certificates are quadratic metrics: :class:`Contraction` (P, alpha) states
+|dzeta_{t+1}|_P <= alpha |dzeta_t|_P for any common input, |z|_P = sqrt(z^T P z), with
+Euclidean overshoot beta = sqrt(cond P). The nonlinear part E tanh(F x) is scaled so
+that a norm bound proves contraction: tanh has slopes in [0, 1], so the Jacobian of
+x -> M x + E tanh(F x) is M + E J F with J diagonal in [0, 1], and in the metric P its
+norm is at most |M|_P + |P^(1/2) E| |F P^(-1/2)|.
+
+Symbols
+
+======= ============ ==================================== ==========================
+symbol  shape        meaning                              paper
+======= ============ ==================================== ==========================
+A       (nx, nx)     linear part of the plant             eqn:linear-system
+E, F    (nx, nf),    nonlinear part E tanh(F x)           f of eqn:system
+        (nf, nx)
+B, C    (nx, nu),    input, measurement                   eqn:system
+        (ny, nx)
+K, L    (nu, nx),    LQR gain, Kalman predictor gain      eqn:linear-Kb
+        (nx, ny)
+P       (n, n)       contraction metric                   dfn:contraction
+======= ============ ==================================== ==========================
+
+The plants have Bw = I (w is added to the state, as in eqn:system), so d = [w; v]
+has nx + ny entries.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+
+from . import analysis, closed_loop, lqg, ren, tree
+from .analysis import RENBounds, sym_sqrt
+from .blocks import T, BaseController, LinearObserver, LinearPlant, QuadraticCost
+
+__all__ = ["TanhMap", "NonlinearPlant", "NonlinearObserver", "StateFeedbackObserver",
+           "Contraction", "linear_contraction", "contracting_map", "random_ren",
+           "LTISystem", "lti_system",
+           "PartiallyObservedSystem", "partially_observed_system",
+           "stable_partially_observed_system", "StateFeedbackSystem",
+           "state_feedback_system", "DTubeConstants"]
+
+
+def _norm2(M: np.ndarray) -> float:
+    return float(np.linalg.norm(M, 2)) if M.size else 0.0
+
+
+# ---------------------------------------------------------------------------------
+# Nonlinear blocks
+# ---------------------------------------------------------------------------------
+
+class TanhCache(NamedTuple):
+    slope: np.ndarray     # (nf, B) tanh'(F x) = 1 - tanh(F x)^2
+
+
+@dataclass(frozen=True)
+class TanhMap:
+    """f(x) = A x + E tanh(F x). A (nx, nx), E (nx, nf), F (nf, nx)."""
+
+    A: np.ndarray
+    E: np.ndarray
+    F: np.ndarray
+
+    def apply(self, x: np.ndarray):
+        """f(x) (nx, B) for x (nx, B), and the slopes for :meth:`apply_vjp`."""
+        h = np.tanh(self.F @ x)                                # (nf, B)
+        return self.A @ x + self.E @ h, TanhCache(1.0 - h ** 2)
+
+    def apply_vjp(self, f_bar: np.ndarray, cache: TanhCache) -> np.ndarray:
+        """x_bar = A^T f_bar + F^T (slope * E^T f_bar): x feeds both terms, they add."""
+        return T(self.A) @ f_bar + T(self.F) @ (cache.slope * (T(self.E) @ f_bar))
+
+
+class MapCache(NamedTuple):
+    f: TanhCache
+
+
+@dataclass(frozen=True)
+class NonlinearPlant:
+    """x+ = f(x) + B u + Bw w, y = C x + v (eqn:system with eta = 0)."""
+
+    f: TanhMap
+    B: np.ndarray
+    Bw: np.ndarray
+    C: np.ndarray
+
+    @property
+    def sizes(self) -> tuple[int, int, int, int]:
+        """(nx, nu, nw, ny)."""
+        return self.B.shape[0], self.B.shape[1], self.Bw.shape[1], self.C.shape[0]
+
+    def step(self, x: np.ndarray, u: np.ndarray, w: np.ndarray):
+        fx, c = self.f.apply(x)
+        return fx + self.B @ u + self.Bw @ w, MapCache(c)
+
+    def step_vjp(self, x_next_bar: np.ndarray, cache: MapCache):
+        """(x_bar, u_bar)."""
+        return self.f.apply_vjp(x_next_bar, cache.f), T(self.B) @ x_next_bar
+
+
+@dataclass(frozen=True)
+class NonlinearObserver:
+    """xhat+ = f(xhat) + B u + L (y - C xhat), yhat = C xhat (eqn:observer).
+
+    An exact copy of the plant driven by the innovation through L, so A3 (observer
+    correctness) holds: with x = xhat and v = 0 the correction vanishes.
+    """
+
+    f: TanhMap
+    B: np.ndarray
+    C: np.ndarray
+    L: np.ndarray
+
+    @property
+    def nx(self) -> int:
+        return self.B.shape[0]
+
+    def step(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray):
+        fx, c = self.f.apply(xhat)
+        return fx + self.B @ u + self.L @ (y - self.C @ xhat), MapCache(c)
+
+    def step_vjp(self, xhat_next_bar: np.ndarray, cache: MapCache):
+        """(xhat_bar, y_bar, u_bar): xhat feeds f and the innovation, cotangents add."""
+        y_bar = T(self.L) @ xhat_next_bar                        # undoes L (y - C xhat)
+        xhat_bar = self.f.apply_vjp(xhat_next_bar, cache.f) - T(self.C) @ y_bar
+        return xhat_bar, y_bar, T(self.B) @ xhat_next_bar
+
+
+@dataclass(frozen=True)
+class StateFeedbackObserver:
+    """xhat_{t+1} = f(y_t) + B u_t with y = x: the one-step prediction of eqn:
+    state-feedback-innovations, so that ytilde_t = x_t - xhat_t = w_{t-1} (C = I)."""
+
+    f: TanhMap
+    B: np.ndarray
+
+    @property
+    def nx(self) -> int:
+        return self.B.shape[0]
+
+    @property
+    def C(self) -> np.ndarray:
+        return np.eye(self.nx)
+
+    def step(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray):
+        fy, c = self.f.apply(y)
+        return fy + self.B @ u, MapCache(c)
+
+    def step_vjp(self, xhat_next_bar: np.ndarray, cache: MapCache):
+        """(xhat_bar, y_bar, u_bar): xhat does not enter the prediction."""
+        return (np.zeros_like(xhat_next_bar), self.f.apply_vjp(xhat_next_bar, cache.f),
+                T(self.B) @ xhat_next_bar)
+
+
+# ---------------------------------------------------------------------------------
+# Certificates
+# ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Contraction:
+    """|dzeta_{t+1}|_P <= alpha |dzeta_t|_P under common inputs; P normalised to
+    lambda_min(P) = 1, so |z| <= |z|_P <= sqrt(lambda_max) |z|."""
+
+    P: np.ndarray
+    alpha: float
+
+    @property
+    def beta(self) -> float:
+        """Euclidean overshoot: |dzeta_t| <= beta alpha^t |dzeta_0|."""
+        lam = np.linalg.eigvalsh(self.P)
+        return float(np.sqrt(lam[-1] / lam[0]))
+
+    def gain(self, M: np.ndarray, right: np.ndarray | None = None) -> float:
+        """|P^(1/2) M| (or |P^(1/2) M R^(-1/2)| with ``right`` = R): how far an input
+        through M moves the state in this metric."""
+        Ph, _ = sym_sqrt(self.P)
+        if right is None:
+            return _norm2(Ph @ M)
+        return _norm2(Ph @ M @ sym_sqrt(right)[1])
+
+
+def linear_contraction(M: np.ndarray, margin: float = 0.5) -> Contraction:
+    """Metric for zeta+ = M zeta: P solves (M/a)^T P (M/a) - P = -I with
+    a = rho(M) + margin (1 - rho(M)), and alpha = |P^(1/2) M P^(-1/2)| < a."""
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    if rho >= 1:
+        raise ValueError(f"M is not Schur stable (spectral radius {rho})")
+    a = rho + margin * (1.0 - rho)
+    P = scipy.linalg.solve_discrete_lyapunov((M / a).T, np.eye(M.shape[0]))
+    P = 0.5 * (P + P.T)
+    P = P / np.linalg.eigvalsh(P)[0]
+    Ph, Pmh = sym_sqrt(P)
+    return Contraction(P, _norm2(Ph @ M @ Pmh))
+
+
+def _with_nonlinearity(lin: Contraction, M: np.ndarray, E: np.ndarray, F: np.ndarray,
+                       slope_norm: float = 1.0) -> Contraction:
+    """The metric of M, with rate raised by slope_norm |P^(1/2) E| |F P^(-1/2)|."""
+    Ph, Pmh = sym_sqrt(lin.P)
+    return Contraction(lin.P, lin.alpha + slope_norm * _norm2(Ph @ E) * _norm2(F @ Pmh))
+
+
+def _random_A(rng: np.random.Generator, n: int, radius: tuple[float, float]) -> np.ndarray:
+    A = rng.standard_normal((n, n))
+    r = np.max(np.abs(np.linalg.eigvals(A)))
+    return A * rng.uniform(*radius) / r
+
+
+def _lqg(A, B, C):
+    K = lqg.lqr_gain(A, B, np.eye(A.shape[0]), np.eye(B.shape[1]))
+    L = lqg.predictor_gain(A, C, np.eye(A.shape[0]), np.eye(C.shape[0]))
+    return K, L
+
+
+def contracting_map(rng: np.random.Generator, nx: int, nf: int | None = None,
+                    share: float = 0.5, radius: tuple[float, float] = (0.3, 0.95)
+                    ) -> tuple[TanhMap, Contraction]:
+    """A random contracting map f(x) = A x + E tanh(F x) and its certificate.
+
+    A has spectral radius in ``radius``; E is scaled so that |P^(1/2) E| |F P^(-1/2)|
+    takes ``share`` of the margin 1 - |A|_P of A's Lyapunov metric P.
+    """
+    nf = nx if nf is None else nf
+    A = _random_A(rng, nx, radius)
+    E0 = rng.standard_normal((nx, nf))
+    F = rng.standard_normal((nf, nx))
+    E0, F = E0 / _norm2(E0), F / _norm2(F)
+    lin = linear_contraction(A)
+    per = _with_nonlinearity(lin, A, E0, F).alpha - lin.alpha
+    scale = share * (1.0 - lin.alpha) / per
+    return TanhMap(A, scale * E0, F), Contraction(lin.P, lin.alpha + scale * per)
+
+
+# ---------------------------------------------------------------------------------
+# Random Youla parameters
+# ---------------------------------------------------------------------------------
+
+def random_ren(rng: np.random.Generator, kind: str, n_in: int, n_out: int, nx: int, nv: int,
+               gamma: float = 1.0, alpha_bar: float = 0.9, perturb: float = 0.3,
+               biases: bool = True, activation: str = "tanh") -> ren.DirectREN:
+    """A generic contracting or Lipschitz REN Q: ytilde (n_in) -> utilde (n_out).
+
+    Drawn with ``ContractingREN.init`` / ``LipschitzREN.init`` and then every direct
+    parameter is moved by ``perturb`` N(0, 1) (the init has D22 = 0 and, for the
+    Lipschitz REN, N = 0; the perturbation makes them generic; any direct parameters
+    are certified, so the REN stays contracting / gamma-Lipschitz). ``biases=False``
+    zeroes bx, bv, by, so Q(0) = 0 from q = 0 (needed for finite-gain statements).
+    """
+    if kind == "contracting":
+        p = ren.ContractingREN.init(n_in, nx, nv, n_out, rng=rng, alpha_bar=alpha_bar,
+                                    activation=activation)
+    elif kind == "lipschitz":
+        p = ren.LipschitzREN.init(n_in, nx, nv, n_out, gamma=gamma, rng=rng,
+                                  alpha_bar=alpha_bar, activation=activation)
+    else:
+        raise ValueError(f"kind must be 'contracting' or 'lipschitz', got {kind!r}")
+    p = tree.tree_map(lambda a: a + perturb * rng.standard_normal(a.shape), p)
+    if not biases:
+        p = dataclasses.replace(p, bx=np.zeros_like(p.bx), bv=np.zeros_like(p.bv),
+                                by=np.zeros_like(p.by))
+    return p
+
+
+# ---------------------------------------------------------------------------------
+# (a) LTI plants with LQG observers and base controllers (Theorem 1)
+# ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LTISystem:
+    """An LTI plant with its LQG predictor and base controller (eqn:linear-Kb).
+
+    observer : metric of the observer error xtilde+ = (A - LC) xtilde (+ w - L v)
+    base : metric of xhat+ = (A - BK) xhat (+ inputs)
+    """
+
+    task: closed_loop.Task
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    K: np.ndarray
+    L: np.ndarray
+    observer: Contraction
+    base: Contraction
+
+    def contraction_certificate(self, qb: RENBounds, margin: float = 0.25
+                                ) -> analysis.Cascade:
+        """|dchi_t| <= beta rho^t |dchi_0| for chi = [x; xhat; q] under common (w, v).
+
+        Cascade of Theorem 1 (proof via Prop. 1 and Theorem 5): the observer error
+        xtilde is autonomous, Q is driven by ytilde = C xtilde + v, and xhat by
+        (xtilde, utilde): xhat+ = (A - BK) xhat + B h_q(q, ytilde) + L (C xtilde + v).
+        """
+        Po, Pb = self.observer.P, self.base.P
+        _, Po_mh = sym_sqrt(Po)
+        C_o = _norm2(self.C @ Po_mh)                     # |C dxtilde| per |dxtilde|_Po
+        b = np.zeros((3, 3))
+        b[1, 0] = qb.l_r * C_o                                             # q <- xtilde
+        b[2, 0] = self.base.gain(self.L @ self.C, Po) + self.base.gain(self.B) * qb.c_r * C_o
+        b[2, 1] = self.base.gain(self.B) * qb.c_q                          # xhat <- q
+        nx, nq = self.A.shape[0], qb.P.shape[0]
+        S = np.zeros((2 * nx + nq, 2 * nx + nq))         # zeta = (xtilde, q, xhat) = S chi
+        S[:nx, :nx], S[:nx, nx:2 * nx] = np.eye(nx), -np.eye(nx)
+        S[nx:nx + nq, 2 * nx:] = np.eye(nq)
+        S[nx + nq:, nx:2 * nx] = np.eye(nx)
+        return analysis.cascade_certificate([Po, qb.P, Pb],
+                                            [self.observer.alpha, qb.alpha, self.base.alpha],
+                                            b, margin, coords=S)
+
+    def transfer_matrices(self):
+        """State-space data (A, B, C, D) of G_zd, G_zu (base loop, z = [x; u]) and of
+        T_yd: d -> ytilde (the innovations system of Prop. 1)."""
+        A, B, C, K, L = self.A, self.B, self.C, self.K, self.L
+        nx, nu, ny = A.shape[0], B.shape[1], C.shape[0]
+        Acl = np.block([[A, -B @ K], [L @ C, A - B @ K - L @ C]])      # state (x, xhat)
+        Cz = np.block([[np.eye(nx), np.zeros((nx, nx))], [np.zeros((nu, nx)), -K]])
+        Bd = np.block([[np.eye(nx), np.zeros((nx, ny))], [np.zeros((nx, nx)), L]])
+        Bu = np.vstack([B, B])
+        Dzu = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
+        G_zd = (Acl, Bd, Cz, np.zeros((nx + nu, nx + ny)))
+        G_zu = (Acl, Bu, Cz, Dzu)
+        T_yd = (A - L @ C, np.hstack([np.eye(nx), -L]), C,
+                np.hstack([np.zeros((ny, nx)), np.eye(ny)]))
+        return G_zd, G_zu, T_yd
+
+    def lipschitz_bound(self, gamma_q: float) -> float:
+        """gamma_cl with ||dz||_T <= gamma_cl ||dd||_T from equal initial states.
+
+        Theorem 5's series composition: ytilde = T_yd d is independent of utilde
+        (Prop. 1), utilde = Q(ytilde) is gamma_q-Lipschitz, and z = G_zd d + G_zu utilde,
+        so gamma_cl = |G_zd|_inf + |G_zu|_inf gamma_q |T_yd|_inf (python-control).
+        """
+        G_zd, G_zu, T_yd = self.transfer_matrices()
+        return (analysis.hinf_norm(*G_zd)
+                + analysis.hinf_norm(*G_zu) * gamma_q * analysis.hinf_norm(*T_yd))
+
+
+def lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
+               radius: tuple[float, float] = (0.6, 1.3)) -> LTISystem:
+    """A random LTI plant x+ = A x + B u + w, y = C x + v with an LQG base controller.
+
+    A has spectral radius drawn from ``radius`` (possibly unstable); K = LQR(I, I) and
+    L = Kalman predictor(I, I) from :mod:`youla_ref.lqg`, so A - BK and A - LC are
+    Schur stable (Theorem 1's hypotheses). Base controller u = -K xhat (Kx = -K, Ky = 0);
+    observer xhat+ = A xhat + B u + L (y - C xhat). Cost x^T x + u^T u (a placeholder).
+    """
+    A = _random_A(rng, nx, radius)
+    B = rng.standard_normal((nx, nu))
+    C = rng.standard_normal((ny, nx))
+    K, L = _lqg(A, B, C)
+    task = closed_loop.Task(LinearPlant(A, B, np.eye(nx), C), LinearObserver(A, B, C, L),
+                            BaseController(-K, np.zeros((nu, ny))),
+                            QuadraticCost(np.eye(nx), np.eye(nu)), "random-lti")
+    return LTISystem(task, A, B, C, K, L, linear_contraction(A - L @ C),
+                     linear_contraction(A - B @ K))
+
+
+# ---------------------------------------------------------------------------------
+# (b) Partially observed nonlinear plants satisfying A1-A4 (Theorems 3, 4, Cor. 1)
+# ---------------------------------------------------------------------------------
+
+class DTubeConstants(NamedTuple):
+    """Constants of Theorem 4 (eqn:dtube-contraction-youla) for chi = [xbar; xtilde]:
+
+        |dchi_t| <= (kappa_bar |dxbar_0| + kappa_tilde (|xtilde^a_0| + |xtilde^b_0|)) alpha^t
+                    + gamma1 ||d||_{t-1,inf}.
+    """
+
+    kappa_bar: float
+    kappa_tilde: float
+    alpha: float
+    gamma1: float
+
+
+@dataclass(frozen=True)
+class PartiallyObservedSystem:
+    """x+ = A x + E tanh(F x) + B u + w, y = C x + v, with observer and base controller.
+
+    observer : metric of the observer xhat+ = f(xhat) + B u + L (y - C xhat) under common
+        (u, y) (A2: contracting; its update is |L|-Lipschitz in y)
+    base : metric of the base loop G_Kb (plant with u = -K xhat + utilde, xhat its
+        state), on the engine's coordinates (x, xhat), under common (d, utilde) (A1)
+    """
+
+    task: closed_loop.Task
+    f: TanhMap
+    B: np.ndarray
+    C: np.ndarray
+    K: np.ndarray
+    L: np.ndarray
+    observer: Contraction
+    base: Contraction
+
+    @property
+    def gamma_o(self) -> float:
+        """Lipschitz bound of the observer update with respect to y: |L|."""
+        return _norm2(self.L)
+
+    @property
+    def gamma_h(self) -> float:
+        """Lipschitz bound of the output map h(x) = C x."""
+        return _norm2(self.C)
+
+    def gkb_q(self, qb: RENBounds, margin: float = 0.25) -> tuple[analysis.Cascade, float]:
+        """G_Kb o Q with ytilde an external input (the system xbar+ = f_c(xbar, d, ytilde)
+        of the proof of Theorem 4), state xbar = [x; xhat; q] (xhat is the base
+        controller's state s here).
+
+        Returns its cascade certificate (alpha_c = rho, beta_c = beta; Q upstream of the
+        base loop through utilde = h_q, which enters x+ and xhat+ as B utilde) and
+        gamma~_c, the Euclidean Lipschitz bound of f_c in ytilde (B h_q into x+ and
+        xhat+, f_q into q+): sqrt(2 (|B| c_r)^2 + l_r_euclid^2).
+        """
+        nx, nq = self.B.shape[0], qb.P.shape[0]
+        b = np.array([[0.0, 0.0], [self.base.gain(np.vstack([self.B, self.B])) * qb.c_q, 0.0]])
+        S = np.zeros((2 * nx + nq, 2 * nx + nq))         # zeta = (q, x, xhat) = S xbar
+        S[:nq, 2 * nx:] = np.eye(nq)
+        S[nq:, :2 * nx] = np.eye(2 * nx)
+        cas = analysis.cascade_certificate([qb.P, self.base.P], [qb.alpha, self.base.alpha],
+                                           b, margin, coords=S)
+        return cas, float(np.sqrt(2.0 * (_norm2(self.B) * qb.c_r) ** 2 + qb.l_r_euclid ** 2))
+
+    def contraction_certificate(self, qb: RENBounds, margin: float = 0.25
+                                ) -> analysis.Cascade:
+        """Corollary 1: with d = 0 and xtilde_0 = 0 the innovations vanish, the loop is
+        G_Kb o Q, and |dchi_t| <= beta rho^t |dchi_0| for chi = [x; xhat; q]."""
+        return self.gkb_q(qb, margin)[0]
+
+    def dtube_constants(self, qb: RENBounds, margin: float | None = None) -> DTubeConstants:
+        """The constants of the proof of Theorem 4 (proofs.tex, app:proof-main-result).
+
+        Observer: alpha_o, beta_o, gamma_o' = sqrt(gamma_o^2 + 1), sigma_o =
+        beta_o/(1 - alpha_o), beta~_o = gamma_h beta_o, sigma~_o = 2 (gamma_h sigma_o
+        gamma_o' + 1). G_Kb o Q (:meth:`gkb_q`): alpha_c, beta_c, gamma~_c,
+        sigma_c = beta_c/(1 - alpha_c). Lemma 1 with eps = alpha_o gives (rho, tau):
+        the proof's rho = max(alpha_c, alpha_o) when the two rates differ by at least a
+        quarter of the margin to 1, else the equal-rate form with rho halfway to 1.
+        Then kappa_bar = beta_c, kappa_tilde = beta_o + gamma~_c beta_c beta~_o tau,
+        alpha = rho, gamma1 = 2 sigma_o gamma_o' + gamma~_c sigma~_o sigma_c.
+        ``margin`` is the cascade's (None: the one of 0.1, 0.25, 0.5 giving the
+        smallest gamma1).
+        """
+        if margin is None:
+            options = [self.dtube_constants(qb, mg) for mg in (0.1, 0.25, 0.5)]
+            return min(options, key=lambda c: c.gamma1)
+        a_o, b_o = self.observer.alpha, self.observer.beta
+        g_o1 = np.sqrt(self.gamma_o ** 2 + 1.0)
+        s_o = b_o / (1.0 - a_o)
+        bt_o = self.gamma_h * b_o
+        st_o = 2.0 * (self.gamma_h * s_o * g_o1 + 1.0)
+        cas, g_c = self.gkb_q(qb, margin)
+        a_c, b_c = cas.rho, cas.beta
+        s_c = b_c / (1.0 - a_c)
+        top = max(a_c, a_o)
+        if abs(a_c - a_o) >= 0.25 * (1.0 - top):
+            rho, tau = analysis.lemma1_constants(a_c, a_o)
+        else:
+            rho, tau = analysis.lemma1_constants(a_c, a_o, rho=0.5 * (1.0 + top))
+        return DTubeConstants(kappa_bar=b_c, kappa_tilde=float(b_o + g_c * b_c * bt_o * tau),
+                              alpha=rho, gamma1=float(2.0 * s_o * g_o1 + g_c * st_o * s_c))
+
+    def finite_gain_bound(self, gamma_q: float) -> float:
+        """gamma with ||z||_T <= gamma ||d||_T from the origin (Theorem 3, part 1).
+
+        Needs f(0) = 0 and Q(0) = 0 (REN without biases). From the proof of Theorem 4:
+        ||ytilde||_T <= (gamma_h sigma_o gamma_o' + 1) ||d||_T (xtilde_0 = 0), utilde is
+        gamma_q times that, and the base loop (contracting, state 0 at rest) sees the
+        input [B utilde + w; B utilde + L v], of size <= sqrt(2)|B||utilde| +
+        max(1, |L|)|d|; z = [x; -K xhat + utilde].
+        """
+        g_o1 = np.sqrt(self.gamma_o ** 2 + 1.0)
+        s_o = self.observer.beta / (1.0 - self.observer.alpha)
+        g_u = gamma_q * (self.gamma_h * s_o * g_o1 + 1.0)
+        s_b = self.base.beta / (1.0 - self.base.alpha)
+        nx, nu = self.B.shape
+        Cz = np.block([[np.eye(nx), np.zeros((nx, nx))], [np.zeros((nu, nx)), -self.K]])
+        return (_norm2(Cz) * s_b * (np.sqrt(2.0) * _norm2(self.B) * g_u
+                                    + max(1.0, self.gamma_o)) + g_u)
+
+
+def partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
+                              nf: int | None = None, share: float = 0.5,
+                              radius: tuple[float, float] = (0.6, 1.2)
+                              ) -> PartiallyObservedSystem:
+    """A random partially observed nonlinear plant meeting A1-A4.
+
+    x+ = A x + E tanh(F x) + B u + w, y = C x + v; K, L are the LQG gains of (A, B, C);
+    observer xhat+ = f(xhat) + B u + L (y - C xhat) (an exact copy: A3); u = -K xhat.
+
+    Why the assumptions hold. In coordinates (xhat, xtilde = x - xhat) the base loop is
+    [xhat; xtilde]+ = M [xhat; xtilde] + blkdiag(E, E) J blkdiag(F, F) [...] with
+    M = [[A - BK, LC], [0, A - LC]] Schur stable and J = [[J_s, 0], [J_x - J_s, J_x]]
+    built from two diagonal slope matrices in [0, 1]: per coordinate a 2x2 block
+    [[a, 0], [b - a, b]] of Frobenius norm <= sqrt(2), so |J| <= sqrt(2). E is scaled so
+    that sqrt(2) |P^(1/2) blkdiag(E, E)| |blkdiag(F, F) P^(-1/2)| uses ``share`` of the
+    margin 1 - |M|_P (A1: contracting; Lipschitz as its inputs enter linearly), and also
+    of the observer's margin 1 - |A - LC|_Po (A2, with Jacobian A - LC + E J F). A3 holds
+    by construction, A4 as every map is smooth. The plant itself may be unstable.
+    """
+    nf = nx if nf is None else nf
+    A = _random_A(rng, nx, radius)
+    B = rng.standard_normal((nx, nu))
+    C = rng.standard_normal((ny, nx))
+    K, L = _lqg(A, B, C)
+    E0 = rng.standard_normal((nx, nf))
+    F = rng.standard_normal((nf, nx))
+    E0, F = E0 / _norm2(E0), F / _norm2(F)
+    Z = np.zeros((nx, nx))
+    M = np.block([[A - B @ K, L @ C], [Z, A - L @ C]])
+    base_lin = linear_contraction(M)
+    obs_lin = linear_contraction(A - L @ C)
+    EE0, FF = scipy.linalg.block_diag(E0, E0), scipy.linalg.block_diag(F, F)
+    per_base = np.sqrt(2.0) * (_with_nonlinearity(base_lin, M, EE0, FF).alpha - base_lin.alpha)
+    per_obs = _with_nonlinearity(obs_lin, A - L @ C, E0, F).alpha - obs_lin.alpha
+    scale = share * min((1.0 - base_lin.alpha) / per_base, (1.0 - obs_lin.alpha) / per_obs)
+    E = scale * E0
+    base = Contraction(base_lin.P, base_lin.alpha + scale * per_base)
+    observer = Contraction(obs_lin.P, obs_lin.alpha + scale * per_obs)
+    # the base metric on (xhat, xtilde), moved to the engine's (x, xhat):
+    # (xhat, xtilde) = S (x, xhat) with S = [[0, I], [I, -I]]
+    I = np.eye(nx)
+    S = np.block([[Z, I], [I, -I]])
+    P_eng = S.T @ base.P @ S
+    base = Contraction(0.5 * (P_eng + P_eng.T) / np.linalg.eigvalsh(P_eng)[0], base.alpha)
+    f = TanhMap(A, E, F)
+    task = closed_loop.Task(NonlinearPlant(f, B, np.eye(nx), C), NonlinearObserver(f, B, C, L),
+                            BaseController(-K, np.zeros((nu, ny))),
+                            QuadraticCost(np.eye(nx), np.eye(nu)), "random-po-nonlinear")
+    return PartiallyObservedSystem(task, f, B, C, K, L, observer, base)
+
+
+def stable_partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
+                                     rate: float = 0.95, nonlinear_share: float = 0.85,
+                                     saturation: float = 3.0) -> PartiallyObservedSystem:
+    """A strongly nonlinear, stable plant with K_b = 0 and an open-loop observer copy:
+    the structure of Example 1 (ex:counter-example-1), at random.
+
+    x+ = A x + E tanh(F x) + B u + w, y = C x + v with |A| = rate (1 - share) and
+    |E| |F| = rate share (F = F0 / saturation, so tanh saturates for |x| ~ saturation),
+    hence |df/dx| <= rate < 1 in the Euclidean norm (P = I). Base controller 0, observer
+    xhat+ = f(xhat) + B u (L = 0, gamma_o = 0). Why A1-A4 hold: the base loop is the
+    plant and its copy side by side, each contracting at ``rate`` in P = I (A1, with
+    metric blkdiag(I, I) on (x, xhat)); the observer is that copy (A2); it replicates
+    the plant when d = 0 (A3); every map is smooth (A4). Unlike the LQG family the
+    nonlinearity carries most of the dynamics, so the innovations are strongly coupled
+    to utilde and a high-gain Q can destroy contraction under d != 0 (as in Ex 1).
+    """
+    A = rng.standard_normal((nx, nx))
+    A *= rate * (1.0 - nonlinear_share) / _norm2(A)
+    E = rng.standard_normal((nx, nx))
+    F = rng.standard_normal((nx, nx))
+    E *= rate * nonlinear_share * saturation / _norm2(E)
+    F /= saturation * _norm2(F)
+    B = rng.standard_normal((nx, nu))
+    C = rng.standard_normal((ny, nx))
+    K, L = np.zeros((nu, nx)), np.zeros((nx, ny))
+    f = TanhMap(A, E, F)
+    task = closed_loop.Task(NonlinearPlant(f, B, np.eye(nx), C), NonlinearObserver(f, B, C, L),
+                            BaseController(-K, np.zeros((nu, ny))),
+                            QuadraticCost(np.eye(nx), np.eye(nu)), "random-po-stable")
+    return PartiallyObservedSystem(task, f, B, C, K, L, Contraction(np.eye(nx), rate),
+                                   Contraction(np.eye(2 * nx), rate))
+
+
+# ---------------------------------------------------------------------------------
+# (c) Full-state-feedback nonlinear plants (Theorem 2)
+# ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StateFeedbackSystem:
+    """x+ = A x + E tanh(F x) + B u + w, y = x, base u = -K y, observer f(y) + B u.
+
+    base : metric of the base loop x+ = f(x) - BK x (+ B utilde + w), common inputs.
+    The paper's d is w alone here (v = 0: perfect state measurement).
+    """
+
+    task: closed_loop.Task
+    f: TanhMap
+    B: np.ndarray
+    K: np.ndarray
+    base: Contraction
+
+    def contraction_certificate(self, qb: RENBounds, margin: float = 0.25
+                                ) -> analysis.Cascade:
+        """|dchi_t| <= beta rho^(t-1) |dchi_1| for t >= 1, chi = [x; xhat; q].
+
+        From t = 1 on, ytilde_t = w_{t-1} is common to both trajectories (Prop. 1), so
+        Q contracts by itself and drives the base loop through B h_q: a two-block
+        cascade (q, x). xhat_t = x_t - w_{t-1} moves with x, so |dchi| <= sqrt(2) |(dq, dx)|.
+        """
+        b = np.array([[0.0, 0.0], [self.base.gain(self.B) * qb.c_q, 0.0]])
+        cas = analysis.cascade_certificate([qb.P, self.base.P], [qb.alpha, self.base.alpha],
+                                           b, margin)
+        return cas._replace(beta=np.sqrt(2.0) * cas.beta)
+
+    def lipschitz_bound(self, gamma_q: float) -> float:
+        """gamma_cl with ||dz||_T <= gamma_cl ||dw||_T from equal initial states.
+
+        ||dytilde|| <= ||dw|| (ytilde_t = w_{t-1}), ||dutilde|| <= gamma_q ||dw||, the base
+        loop gives ||dx|| <= sigma_b (|B| ||dutilde|| + ||dw||) with sigma_b = beta_b /
+        (1 - alpha_b) (Lemma 1 summed in l2), and z = [x; -K x + utilde].
+        """
+        s_b = self.base.beta / (1.0 - self.base.alpha)
+        nx = self.B.shape[0]
+        return (_norm2(np.vstack([np.eye(nx), -self.K])) * s_b
+                * (_norm2(self.B) * gamma_q + 1.0) + gamma_q)
+
+
+def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | None = None,
+                          share: float = 0.5, radius: tuple[float, float] = (0.6, 1.3)
+                          ) -> StateFeedbackSystem:
+    """A random full-state-feedback nonlinear plant for Theorem 2.
+
+    x+ = A x + E tanh(F x) + B u + w, y = x (v = 0). K = LQR(A, B), base u = -K y
+    (Kx = 0, Ky = -K). The base loop x+ = (A - BK) x + E tanh(F x) has Jacobian
+    A - BK + E J F; E is scaled so |P^(1/2) E| |F P^(-1/2)| takes ``share`` of
+    1 - |A - BK|_P: contracting, and Lipschitz in (w, utilde), with k Lipschitz
+    (Theorem 2's hypotheses). The observer predicts xhat_{t+1} = f(y_t) + B u_t, so
+    ytilde_t = w_{t-1} (eqn:state-feedback-innovations) with xhat_0 = 0 giving
+    ytilde_0 = x_0 (the paper's w_{-1} := x_0).
+    """
+    nf = nx if nf is None else nf
+    A = _random_A(rng, nx, radius)
+    B = rng.standard_normal((nx, nu))
+    K = lqg.lqr_gain(A, B, np.eye(nx), np.eye(nu))
+    E0 = rng.standard_normal((nx, nf))
+    F = rng.standard_normal((nf, nx))
+    E0, F = E0 / _norm2(E0), F / _norm2(F)
+    lin = linear_contraction(A - B @ K)
+    per = _with_nonlinearity(lin, A - B @ K, E0, F).alpha - lin.alpha
+    scale = share * (1.0 - lin.alpha) / per
+    f = TanhMap(A, scale * E0, F)
+    I = np.eye(nx)
+    task = closed_loop.Task(NonlinearPlant(f, B, I, I), StateFeedbackObserver(f, B),
+                            BaseController(np.zeros((nu, nx)), -K),
+                            QuadraticCost(I, np.eye(nu)), "random-state-feedback")
+    return StateFeedbackSystem(task, f, B, K, Contraction(lin.P, lin.alpha + scale * per))
