@@ -19,7 +19,7 @@ SCALES = ("quick", "paper")
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 
 __all__ = ["SCALES", "DEFAULT_OUT", "check_scale", "save_results", "load_results",
-           "figure_runner", "figure_main", "band", "moving_average", "running_average"]
+           "figure_runner", "figure_main", "drawn_figure", "band", "moving_average", "running_average"]
 
 
 def check_scale(scale: str) -> str:
@@ -77,6 +77,20 @@ def figure_main(run: Callable, description: str, argv: list[str] | None = None) 
     args = parser.parse_args(argv)
     for path in run(args.scale, args.out, args.plot_only):
         print(path)
+
+
+def drawn_figure(name: str, save: Callable[[Path], list[Path]], description: str):
+    """(run, main) of a drawn figure (a diagram: nothing to compute, nothing to cache but a
+    token, so that ``--plot-only`` behaves as for every other figure). ``save(out_dir)``
+    draws it, runs the layout check and writes PDF and PNG."""
+    def compute(scale: str) -> dict:
+        return {"drawn": np.array(1)}
+
+    def plot(results: dict, out_dir: Path) -> list[Path]:
+        return save(out_dir)
+
+    run = figure_runner(name, compute, plot, per_scale=False)
+    return run, lambda argv=None: figure_main(run, description, argv)
 
 
 def band(ax, x: np.ndarray, Y: np.ndarray, color, label: str | None = None,

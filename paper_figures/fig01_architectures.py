@@ -19,9 +19,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
-from paper_figures.common import figure_main, figure_runner
+from paper_figures.common import drawn_figure
 from paper_figures.diagrams import TEXT_PT, Diagram, new_diagram_figure
 from paper_figures.style import WONG, save_figure
 
@@ -103,12 +102,7 @@ def draw() -> list[Diagram]:
     return panels
 
 
-def compute(scale: str) -> dict[str, np.ndarray]:
-    """Nothing to compute: a diagram is drawn. A token result keeps the figure plumbing."""
-    return {"drawn": np.array(1)}
-
-
-def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
+def save(out_dir: Path) -> list[Path]:
     """Draw Fig 1 and save it as PDF and PNG (after the layout check of every panel)."""
     panels = draw()
     found = [p for d in panels for p in d.problems()]
@@ -117,11 +111,7 @@ def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
     return save_figure(panels[0].fig, out_dir, NAME)
 
 
-run = figure_runner(NAME, compute, plot, per_scale=False)
-
-
-def main(argv: list[str] | None = None) -> None:
-    figure_main(run, __doc__.splitlines()[0], argv)
+run, main = drawn_figure(NAME, save, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

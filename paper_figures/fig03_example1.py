@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from paper_figures.common import DEFAULT_OUT, figure_main, figure_runner
+from paper_figures.common import figure_main, figure_runner
 from paper_figures.style import WONG, new_figure, save_figure, units
 from youla_ref.systems import example1
 

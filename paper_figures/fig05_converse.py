@@ -17,11 +17,9 @@ Run with ``python -m paper_figures.fig05_converse``.
 """
 from __future__ import annotations
 
-from pathlib import Path
 
-import numpy as np
 
-from paper_figures.common import figure_main, figure_runner
+from paper_figures.common import drawn_figure
 from paper_figures.diagrams import COLUMN_PT, Diagram
 from paper_figures.style import WONG
 
@@ -65,21 +63,8 @@ def draw() -> Diagram:
     return d
 
 
-def compute(scale: str) -> dict[str, np.ndarray]:
-    """Nothing to compute: a diagram is drawn. A token result keeps the figure plumbing."""
-    return {"drawn": np.array(1)}
-
-
-def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
-    """Draw Fig 5 and save it as PDF and PNG (after the layout check)."""
-    return draw().save(out_dir, NAME)
-
-
-run = figure_runner(NAME, compute, plot, per_scale=False)
-
-
-def main(argv: list[str] | None = None) -> None:
-    figure_main(run, __doc__.splitlines()[0], argv)
+run, main = drawn_figure(NAME, lambda out_dir: draw().save(out_dir, NAME),
+                         __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from paper_figures.common import DEFAULT_OUT, figure_main, figure_runner
+from paper_figures.common import figure_main, figure_runner
 from youla_ref.systems import cartpole
 
 NAME = "tables"

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from youla_ref import closed_loop as cl
-from youla_ref import gradcheck, lstm, mlp, models, ren, tree
+from youla_ref import gradcheck, mlp, models, ren, tree
 from youla_ref.systems import cartpole, doyle, nonlinear
 
 TOL = 1e-6

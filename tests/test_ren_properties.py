@@ -6,7 +6,6 @@ test asserts a stated bound with the tolerances of spec Sec. 5.5.
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 from hypothesis import given, reject

@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 import types
 
-import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 

@@ -30,12 +30,14 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from youla_ref import analysis, closed_loop, models
 from youla_ref import random_systems as rs
 from youla_ref.systems import example1
+
+from _theory import Worst, _run  # noqa: F401
 
 POLICY = closed_loop.Policy("youla")
 SEEDS = st.integers(0, 2 ** 31 - 1)
@@ -44,30 +46,6 @@ FAST, SLOW = 30, 300
 SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),   # nx, nu, ny
                   st.integers(1, 4), st.integers(1, 6))                       # REN nx, nv
 SCALES = np.array([0.0, 1e-3, 1e-2, 1e-1, 1.0])      # ||d|| over three decades, and 0
-
-
-class Worst:
-    """Number of systems checked and, per named bound, the worst (largest) ratio
-    measured / bound seen (a ratio <= 1 passes; 1 - ratio is the margin)."""
-
-    def __init__(self):
-        self.n, self.ratios = 0, {}
-
-    def add(self, **ratios: float) -> None:
-        self.n += 1
-        for name, r in ratios.items():
-            self.ratios[name] = max(self.ratios.get(name, -np.inf), float(r))
-
-
-def _run(record_property, build, n_examples: int, label: str) -> Worst:
-    worst = Worst()
-    settings(max_examples=n_examples, deadline=None)(build(worst))()
-    record_property(f"{label}_systems", worst.n)
-    for name, r in worst.ratios.items():
-        record_property(f"{label}_{name}_worst_ratio", r)
-    text = ", ".join(f"{name} {r:.3g}" for name, r in worst.ratios.items())
-    print(f"\n{label}: {worst.n} random systems, worst measured/bound: {text}")
-    return worst
 
 
 def _state(task, m, rng, batch: int, scale: float = 1.0) -> closed_loop.LoopState:
@@ -97,7 +75,7 @@ def _lemma1(worst: Worst, horizon: int = 200):
         d = (dbar + delta * eps ** np.arange(horizon))[:, None, None] * dirs
         x, x_star = 3 * rng.standard_normal((2, nx, 4))
         dx0 = np.linalg.norm(x - x_star, axis=0)
-        dist, sum_form = [dx0], [dx0]
+        dist = [dx0]
         for t in range(horizon):
             x = f.apply(x)[0] + offsets[t] + d[t]
             x_star = f.apply(x_star)[0] + offsets[t]

@@ -30,42 +30,20 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from youla_ref import analysis, closed_loop, models, ren
 from youla_ref import random_systems as rs
 from youla_ref.systems import example1
 
+from _theory import Worst, _run  # noqa: F401
+
 POLICY = closed_loop.Policy("youla")
 SEEDS = st.integers(0, 2 ** 31 - 1)
 KINDS = st.sampled_from(["contracting", "lipschitz"])
 FAST, SLOW = 30, 300          # examples per property: default run, -m slow
 FAST_GAIN, SLOW_GAIN = 10, 150  # the gradient-attack properties (about 0.6 s each)
-
-
-class Worst:
-    """Number of systems checked and, per named bound, the worst (largest) ratio
-    measured / bound seen (a ratio <= 1 passes; 1 - ratio is the margin)."""
-
-    def __init__(self):
-        self.n, self.ratios = 0, {}
-
-    def add(self, **ratios: float) -> None:
-        self.n += 1
-        for name, r in ratios.items():
-            self.ratios[name] = max(self.ratios.get(name, -np.inf), float(r))
-
-
-def _run(record_property, build, n_examples: int, label: str) -> Worst:
-    worst = Worst()
-    settings(max_examples=n_examples, deadline=None)(build(worst))()
-    record_property(f"{label}_systems", worst.n)
-    for name, r in worst.ratios.items():
-        record_property(f"{label}_{name}_worst_ratio", r)
-    text = ", ".join(f"{name} {r:.3g}" for name, r in worst.ratios.items())
-    print(f"\n{label}: {worst.n} random systems, worst measured/bound: {text}")
-    return worst
 
 
 def _state(task, m, rng, batch: int, scale: float = 1.0) -> closed_loop.LoopState:

@@ -61,8 +61,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from . import blocks, closed_loop, models, ren
-from .blocks import T
+from . import closed_loop, models, ren
 
 __all__ = ["Record", "record", "stack_state", "record_pair", "trajectory_distance",
            "contraction_estimate", "noise_norm", "PairDistanceCost", "pair_rollout",

@@ -40,7 +40,6 @@ the ensemble.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 

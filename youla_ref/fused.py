@@ -79,7 +79,7 @@ def compose(task: Any, policy: Any, e: ren.ExplicitREN) -> Composite:
     from .closed_loop import _filter    # the same filter resolution as the generic path
 
     arch = policy.architecture
-    P, c = task.plant, task.cost
+    P = task.plant
     nx, nu, nw, ny = P.sizes
     n_in, nq, n_out = models.sizes(e)
     W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, n_out)
@@ -91,8 +91,6 @@ def compose(task: Any, policy: Any, e: ren.ExplicitREN) -> Composite:
     parts = {k: slice(offsets[i], offsets[i + 1])
              for i, k in enumerate(("x", "xhat", "s2", "q", "s1"))}
     nz, nn = int(offsets[-1]), nw + ny
-    Z = lambda r: np.zeros(lead + (r, nz))          # noqa: E731
-    N0 = lambda r: np.zeros(lead + (r, nn))         # noqa: E731
     # y = C x + v
     Ey = _blocks_row([P.C, None, None, None, None], widths, lead, ny)
     Fy = np.broadcast_to(np.concatenate([np.zeros((ny, nw)), np.eye(ny)], axis=1), lead + (ny, nn))

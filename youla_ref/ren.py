@@ -45,7 +45,6 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from . import tree
 from ._checks import check_signal, check_size
 from .tree import static
 
@@ -1130,7 +1129,7 @@ def contraction_lmi(e: ExplicitREN, P: np.ndarray, Lambda: np.ndarray, *,
     alpha_bar is required (``p.config.alpha_bar``): a default of 1 would silently check
     a looser rate for models built with alpha_bar < 1.
     """
-    nx, nv = e.A.shape[-1], e.D11.shape[-1]
+    nx = e.A.shape[-1]
     AB = np.concatenate([e.A, e.B1], axis=-1)
     L = T(AB) @ P @ AB
     L[..., :nx, :nx] -= alpha_bar ** 2 * P
