@@ -714,15 +714,27 @@ class Substitution(NamedTuple):
     Dt_rows: list        # Dt[..., i:i+1, i:]  (2-D: Dt[i, i:])
 
 
-def substitution(D11: np.ndarray) -> Substitution:
-    """The :class:`Substitution` of a strictly lower-triangular D11 (..., nv, nv)."""
+def substitution(D11: np.ndarray, transpose: bool = True) -> Substitution:
+    """The :class:`Substitution` of a strictly lower-triangular D11 (..., nv, nv).
+
+    ``transpose=False`` leaves ``Dt_rows`` as None (a forward-only step does not need
+    them; :func:`equilibrium_vjp` builds them when they are missing).
+    """
     nv = D11.shape[-1]
     D = _unit_diagonal(D11)      # row i is read only up to column i
+    if D11.ndim == 2:
+        D_rows = [D[i, :i + 1] for i in range(nv)]
+    else:
+        D_rows = [D[..., i:i + 1, :i + 1] for i in range(nv)]
+    return Substitution(D_rows, _transposed_rows(D11) if transpose else None)
+
+
+def _transposed_rows(D11: np.ndarray) -> list:
+    nv = D11.shape[-1]
     Dt = _unit_diagonal(T(D11))  # row i = column i of D11, read from column i on
     if D11.ndim == 2:
-        return Substitution([D[i, :i + 1] for i in range(nv)], [Dt[i, i:] for i in range(nv)])
-    return Substitution([D[..., i:i + 1, :i + 1] for i in range(nv)],
-                        [Dt[..., i:i + 1, i:] for i in range(nv)])
+        return [Dt[i, i:] for i in range(nv)]
+    return [Dt[..., i:i + 1, i:] for i in range(nv)]
 
 
 class EquilibriumCache(NamedTuple):
@@ -795,7 +807,7 @@ def equilibrium(D11: np.ndarray, b: np.ndarray, activation: str = "tanh",
     """
     nv = b.shape[-2]
     sigma, second = _sigma_out(activation)
-    plan = substitution(D11) if plan is None else plan
+    plan = substitution(D11, transpose=False) if plan is None else plan
     D_rows = plan.D_rows
     if b.shape[:-2] == D11.shape[:-2] and b.dtype == np.float64:
         lead, w = b.shape[:-2], b.copy()          # the common case, without broadcasting
@@ -851,7 +863,7 @@ def _equilibrium_vjp_signal(w_bar: np.ndarray, cache: EquilibriumCache) -> np.nd
     D11, v, w = cache.D11, cache.v, cache.w
     nv = v.shape[-2]
     J = _sigma_prime(cache.activation, v, w)                           # (nv, batch)
-    Dt_rows = cache.plan.Dt_rows
+    Dt_rows = cache.plan.Dt_rows if cache.plan.Dt_rows is not None else _transposed_rows(D11)
     if w_bar.shape == v.shape and w_bar.dtype == np.float64:
         g = w_bar.copy()
     else:
