@@ -26,16 +26,20 @@ Table 1 rows (counted top to bottom, 8 in all): 1 = LTI partially observed
 the last row, nonlinear partially observed with incremental stability (Secs. IV, V,
 this paper; its converse column is the "(check) under Thms 4-6" entry). ``*_slow`` variants (``-m slow``) run many more examples.
 
-Random systems are built here, not in ``youla_ref.random_systems`` (written in
-parallel): ``_lti_system`` (random plant + LQG base + a random stabilising LTI K),
-``_tanh_system`` (x+ = A x + B u + eps_f E tanh(F x), a certainty-equivalence base and
-a certainty-equivalence K with its own observer and u = -K_K xhat_K + eps_k G2 tanh(G1
-xhat_K); with ``eps=None`` the eps are chosen so that a quadratic certificate proves
-Q_K contracting with a computed gain bound), ``_full_state_system`` (y = x). Base
-controllers satisfy A1 (checked by a spectral radius / certificate); without it the
-identity still holds algebraically but round-off grows (converse module docstring). ``_hinf`` is a dense grid on
-python-control's frequency response plus a bounded 1-D refinement (``control.linfnorm``
-needs slycot, which is not installed).
+Random systems come from :mod:`youla_ref.random_systems`, each a
+``ConverseSystem`` (Youla loop task plus the controller K to reproduce):
+``converse_lti_system`` (random plant + LQG base + a random stabilising LTI K),
+``converse_certainty_equivalence_system`` (x+ = A x + B u + eps_f E tanh(F x), a
+certainty-equivalence base and a certainty-equivalence K with its own observer and
+u = -K_K xhat_K + eps_k G2 tanh(G1 xhat_K); with ``eps=None`` the eps are chosen so that
+a quadratic certificate proves Q_K contracting with a computed gain bound) and
+``converse_state_feedback_system`` (y = x). Base controllers satisfy A1 (checked by a
+spectral radius / certificate); without it the identity still holds algebraically but
+round-off grows (converse module docstring). H-infinity norms are
+``analysis.hinf_norm`` (Q_K's realisation, a safe upper bound) and
+``analysis.hinf_peak`` (the cart-pole's W2 G_d with its peak frequency: a dense grid
+plus a bounded 1-D refinement; ``control.linfnorm`` needs slycot, which is not
+installed); Q_K's gains are measured with ``analysis.model_incremental_gain``.
 
 Initial conditions the converse construction requires (converse module docstring):
 Q_K's observer copy starts at the Youla loop's observer state (xhat'_0 = xhat_0, drawn
@@ -46,19 +50,18 @@ noise are arbitrary. For the full-state case the convention f(x_{-1}, .) := 0 of
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import Any
 
 import control
 import numpy as np
 import pytest
-import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize_scalar
 
-from youla_ref import blocks, converse, gradcheck, lqg, models, ren
+from youla_ref import analysis, blocks, converse, gradcheck, models, ren
 from youla_ref import closed_loop as cl
-from youla_ref.blocks import T
+from youla_ref import random_systems as rs
+from youla_ref.analysis import spectral_radius
 from youla_ref.systems import cartpole as cp
 
 U_TOL = 1e-10          # |u_Youla - u_K| <= U_TOL max(1, |u_K|)
@@ -69,298 +72,12 @@ SLOW = settings(max_examples=200, deadline=None)
 seeds = st.integers(0, 2**31 - 1)
 
 
-def _spectral_radius(M: np.ndarray) -> float:
-    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
-
-
-def _spd(rng, n, floor=0.1):
-    G = rng.standard_normal((n, n))
-    return G @ G.T / n + floor * np.eye(n)
-
-
-# ---------------------------------------------------------------------------------
-# Random systems
-# ---------------------------------------------------------------------------------
-
-class LTISystem(NamedTuple):
-    plant: blocks.LinearPlant
-    observer: blocks.LinearObserver
-    base: blocks.BaseController
-    K: blocks.LinearSS          # the controller to reproduce
-
-
-def _lti_system(seed: int, nx: int, nu: int, ny: int, ky: bool) -> LTISystem:
-    """Random plant (spectral radius 0.5-1.3, possibly unstable), LQG base with random
-    weights (plus a random Ky when ``ky``), and K = a second LQG with random weights
-    whose realisation is randomly perturbed (A_K, B_K, C_K and a feedthrough D_K);
-    the perturbation is halved until the loop K-plant has spectral radius < 0.999."""
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((nx, nx))
-    A *= rng.uniform(0.5, 1.3) / max(_spectral_radius(A), 1e-3)
-    B = rng.standard_normal((nx, nu))
-    C = rng.standard_normal((ny, nx))
-    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
-    Lb = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
-    Ky = 0.3 * rng.standard_normal((nu, ny)) if ky else np.zeros((nu, ny))
-    # Assumption A1: the base controller u = -K_b xhat + Ky y must stabilise the plant,
-    # i.e. A - B K_b + B Ky C Schur (the other base-loop block is A - L_b C). Beyond the
-    # theory this matters numerically: the round-off mismatch e = xhat - xhat' between
-    # the loop's observer and Q_K's copy obeys e+ = (A - B K_b + B Ky C) e.
-    for _ in range(60):
-        if _spectral_radius(A - B @ Kb + B @ Ky @ C) < 0.999:
-            break
-        Ky = 0.5 * Ky
-    else:
-        Ky = np.zeros((nu, ny))
-    KK = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
-    LK = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
-    # K: phi+ = (A - B K_K - L_K C) phi + L_K y, u = -K_K phi (LQG in predictor form)
-    base_K = [A - B @ KK - LK @ C, LK, -KK, np.zeros((nu, ny))]
-    dirs = [rng.standard_normal(M.shape) for M in base_K]
-    scale = 0.3
-    for _ in range(60):
-        AK, BK, CK, DK = (M + scale * d for M, d in zip(base_K, dirs))
-        A_loop = np.block([[A + B @ DK @ C, B @ CK], [BK @ C, AK]])
-        if _spectral_radius(A_loop) < 0.999:
-            break
-        scale /= 2
-    else:
-        AK, BK, CK, DK = base_K
-    return LTISystem(blocks.LinearPlant(A, B, np.eye(nx), C),
-                     blocks.LinearObserver(A, B, C, Lb),
-                     blocks.BaseController(-Kb, Ky), blocks.LinearSS(AK, BK, CK, DK))
-
-
-class TanhPlantCache(NamedTuple):
-    x: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class TanhPlant:
-    """x+ = A x + B u + eps E tanh(F x) + w, y = C x + v (with VJP)."""
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    E: np.ndarray
-    F: np.ndarray
-    eps: float
-
-    @property
-    def sizes(self):
-        return self.A.shape[0], self.B.shape[1], self.A.shape[0], self.C.shape[0]
-
-    def f(self, x, u):
-        return self.A @ x + self.B @ u + self.eps * self.E @ np.tanh(self.F @ x)
-
-    def f_vjp(self, x_next_bar, x):
-        s = 1.0 - np.tanh(self.F @ x) ** 2
-        x_bar = T(self.A) @ x_next_bar + self.eps * T(self.F) @ (s * (T(self.E) @ x_next_bar))
-        return x_bar, T(self.B) @ x_next_bar
-
-    def step(self, x, u, w):
-        return self.f(x, u) + w, TanhPlantCache(x)
-
-    def step_vjp(self, x_next_bar, cache):
-        return self.f_vjp(x_next_bar, cache.x)
-
-
-class TanhObserverCache(NamedTuple):
-    xhat: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class TanhObserver:
-    """Certainty-equivalence observer xhat+ = f(xhat, u) + L (y - C xhat)
-    (eq. observer-linear-innovations), f the plant's noise-free map."""
-
-    plant: TanhPlant
-    L: np.ndarray
-
-    @property
-    def C(self):
-        return self.plant.C
-
-    @property
-    def nx(self):
-        return self.plant.A.shape[0]
-
-    def step(self, xhat, y, u):
-        return self.plant.f(xhat, u) + self.L @ (y - self.C @ xhat), TanhObserverCache(xhat)
-
-    def step_vjp(self, xhat_next_bar, cache):
-        y_bar = T(self.L) @ xhat_next_bar
-        xhat_bar, u_bar = self.plant.f_vjp(xhat_next_bar, cache.xhat)
-        return xhat_bar - T(self.C) @ y_bar, y_bar, u_bar
-
-
-class TanhSystem(NamedTuple):
-    plant: TanhPlant
-    observer: TanhObserver
-    base: blocks.BaseController
-    controller: converse.Controller
-    rho: float                  # certified contraction rate of Q_K (nan if uncertified)
-    P: np.ndarray               # its metric, |dq|_P = sqrt(dq^T P dq)
-    gamma: float                # certified incremental l2 gain of Q_K (nan if uncertified)
-
-
-def _tanh_system(seed: int, nx: int, nu: int, ny: int, eps: float | None) -> TanhSystem:
-    """Nonlinear partially observed plant with certainty-equivalence base and K (Cor 3).
-
-    K: xhat_K+ = f(xhat_K, u) + L_K (y - C xhat_K), u = k(xhat_K) = -K_K xhat_K +
-    eps_k G2 tanh(G1 xhat_K), with weights and gains drawn independently of the base.
-    With a number ``eps``: eps_k = eps and eps_f = min(eps, cap) (cap in the body).
-
-    Certificate (``eps=None``): Q_K's state map z = [xhat'; phi] has Jacobian M + Delta
-    with M = [[A, -B K_K], [L_K C, A - B K_K - L_K C]] (Schur by separation) and
-    ||Delta||_2 <= delta = sqrt(a^2 + b^2 + (a + b)^2), a = eps_f ||E|| ||F||,
-    b = eps_k ||B G2|| ||G1|| (tanh' in [0, 1]). With P solving
-    (M/r0)^T P (M/r0) - P = -I, r0 = (sr(M) + 1)/2, ||M||_P <= r0 sqrt(1 - 1/lmax(P))
-    and ||Delta||_P <= sqrt(cond P) delta, so by the mean-value theorem
-    |dz_{t+1}|_P <= rho |dz_t|_P with rho = ||M||_P + sqrt(cond P) delta. eps_f, eps_k
-    are set so that sqrt(cond P) delta = (1 - ||M||_P)/2. Inputs enter as [L_b; L_K] r
-    and utilde = k(phi) + K_b xhat', so the l2 gain from r-pairs to utilde-pairs with
-    the same initial state is <= c g/(1 - rho) (Young's inequality), with
-    g = ||P^1/2 [L_b; L_K]|| and c = ||[K_b, -K_K] P^-1/2|| + eps_k ||G2|| ||G1|| /
-    sqrt(lmin P).
-    """
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((nx, nx))
-    A *= rng.uniform(0.5, 1.2) / max(_spectral_radius(A), 1e-3)
-    B = rng.standard_normal((nx, nu))
-    C = rng.standard_normal((ny, nx))
-    E = rng.standard_normal((nx, nx))
-    F = rng.standard_normal((nx, nx))
-    E /= np.linalg.norm(E, 2)
-    F /= np.linalg.norm(F, 2)
-    nh = 2
-    G1 = rng.standard_normal((nh, nx))
-    G2 = rng.standard_normal((nu, nh))
-    G1 /= np.linalg.norm(G1, 2)
-    G2 /= np.linalg.norm(G2, 2)
-    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
-    Lb = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
-    KK = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
-    LK = lqg.predictor_gain(A, C, _spd(rng, nx), _spd(rng, ny))
-
-    rho, P, gamma = np.nan, np.eye(2 * nx), np.nan
-    if eps is None:
-        M = np.block([[A, -B @ KK], [LK @ C, A - B @ KK - LK @ C]])
-        r0 = 0.5 * (_spectral_radius(M) + 1.0)
-        P = scipy.linalg.solve_discrete_lyapunov((M / r0).T, np.eye(2 * nx))
-        P = 0.5 * (P + P.T)
-        lam = np.linalg.eigvalsh(P)
-        M_P = r0 * np.sqrt(1.0 - 1.0 / lam[-1])
-        root_cond = np.sqrt(lam[-1] / lam[0])
-        delta = 0.5 * (1.0 - M_P) / root_cond
-        a = b = delta / np.sqrt(6.0)            # delta = sqrt(a^2 + b^2 + (a+b)^2)
-        eps_f = a                                # ||E|| = ||F|| = 1
-        eps_k = b / (np.linalg.norm(B @ G2, 2))  # ||G1|| = 1
-        rho = M_P + root_cond * delta
-        Gr = np.vstack([Lb, LK])
-        g = np.sqrt(np.linalg.eigvalsh(Gr.T @ P @ Gr)[-1])
-        H = np.hstack([Kb, -KK])
-        c = np.sqrt(np.linalg.eigvalsh(H @ np.linalg.solve(P, H.T))[-1]) \
-            + eps_k / np.sqrt(lam[0])
-        gamma = c * g / (1.0 - rho)
-    else:
-        # K's nonlinearity eps_k = eps is free. The plant's is capped so that the model
-        # under the base feedback, x+ = f(x, -K_b x), is certifiably contracting (the
-        # part of assumption A1 that keeps the round-off mismatch between the loop's
-        # observer and Q_K's copy from growing; see the converse module docstring).
-        Mb = A - B @ Kb
-        r0 = 0.5 * (_spectral_radius(Mb) + 1.0)
-        Pb = scipy.linalg.solve_discrete_lyapunov((Mb / r0).T, np.eye(nx))
-        lam = np.linalg.eigvalsh(0.5 * (Pb + Pb.T))
-        Mb_P = r0 * np.sqrt(1.0 - 1.0 / lam[-1])
-        eps_f = min(eps, 0.5 * (1.0 - Mb_P) / np.sqrt(lam[-1] / lam[0]))
-        eps_k = eps
-
-    plant = TanhPlant(A, B, C, E, F, eps_f)
-    observer = TanhObserver(plant, Lb)
-
-    def k(xhat_K):
-        z = np.tanh(G1 @ xhat_K)
-        return -KK @ xhat_K + eps_k * G2 @ z, z
-
-    def k_vjp(u_bar, z):
-        return -T(KK) @ u_bar + eps_k * T(G1) @ ((1.0 - z ** 2) * (T(G2) @ u_bar))
-
-    K = converse.certainty_equivalence_controller(TanhObserver(plant, LK), k, k_vjp, nu)
-    return TanhSystem(plant, observer, blocks.BaseController(-Kb, np.zeros((nu, ny))), K,
-                      rho, P, gamma)
-
-
-class FullStateObserverCache(NamedTuple):
-    y: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class FullStateObserver:
-    """xhat+ = f(y, u) (Cor 2): the plant model evaluated at the measured state; yhat = xhat."""
-
-    plant: TanhPlant
-
-    @property
-    def C(self):
-        return np.eye(self.plant.A.shape[0])
-
-    @property
-    def nx(self):
-        return self.plant.A.shape[0]
-
-    def step(self, xhat, y, u):
-        return self.plant.f(y, u), FullStateObserverCache(y)
-
-    def step_vjp(self, xhat_next_bar, cache):
-        y_bar, u_bar = self.plant.f_vjp(xhat_next_bar, cache.y)
-        return np.zeros_like(xhat_next_bar), y_bar, u_bar
-
-
-def _full_state_system(seed: int, nx: int, nu: int):
-    """Nonlinear full-state plant (eq. system-state-feedback) with C = I, a static
-    base k(y) = -K y (Kx = 0, Ky = -K, LQR on the linear part) and a dynamic nonlinear
-    K: phi+ = A_K phi + B_K y, u = -K y + C_K phi + 0.3 G2 tanh(G1 y)."""
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((nx, nx))
-    A *= rng.uniform(0.5, 1.2) / max(_spectral_radius(A), 1e-3)
-    B = rng.standard_normal((nx, nu))
-    E, F = rng.standard_normal((nx, nx)), rng.standard_normal((nx, nx))
-    plant = TanhPlant(A, B, np.eye(nx), E / np.linalg.norm(E, 2), F / np.linalg.norm(F, 2), 0.2)
-    Kb = lqg.lqr_gain(A, B, _spd(rng, nx), _spd(rng, nu))
-    nphi = int(rng.integers(1, 4))
-    AK = rng.standard_normal((nphi, nphi))
-    AK *= 0.8 / max(_spectral_radius(AK), 1e-3)
-    BK, CK = rng.standard_normal((nphi, nx)), 0.3 * rng.standard_normal((nu, nphi))
-    G1, G2 = rng.standard_normal((2, nx)), rng.standard_normal((nu, 2))
-
-    def f_K(phi, y):
-        return AK @ phi + BK @ y, None
-
-    def f_K_vjp(phi_next_bar, cache):
-        return T(AK) @ phi_next_bar, T(BK) @ phi_next_bar
-
-    def h_K(phi, y):
-        z = np.tanh(G1 @ y)
-        return -Kb @ y + CK @ phi + 0.3 * G2 @ z, z
-
-    def h_K_vjp(u_bar, z):
-        y_bar = -T(Kb) @ u_bar + 0.3 * T(G1) @ ((1 - z ** 2) * (T(G2) @ u_bar))
-        return T(CK) @ u_bar, y_bar
-
-    K = converse.Controller(f_K, f_K_vjp, h_K, h_K_vjp, nphi, nx, nu)
-    base = blocks.BaseController(np.zeros((nu, nx)), -Kb)
-    return plant, FullStateObserver(plant), base, K
-
-
 # ---------------------------------------------------------------------------------
 # Helpers
 # ---------------------------------------------------------------------------------
 
-def _youla_u(plant, observer, base, qk, x0, xhat0, q0, W, V):
+def _youla_u(task, qk, x0, xhat0, q0, W, V):
     """Control sequence of the Youla controller with Q = qk (closed_loop.simulate)."""
-    task = cl.Task(plant, observer, base, blocks.QuadraticCost(np.eye(plant.sizes[0]),
-                                                               np.eye(plant.sizes[1])))
     B = x0.shape[-1]
     state0 = cl.LoopState(x=x0, xhat=xhat0, s2=np.zeros((0, B)), q=q0, s1=np.zeros((0, B)))
     return cl.simulate(task, cl.Policy("youla"), qk, state0, W, V, prepared=True)
@@ -394,82 +111,23 @@ def _fit_rate(d: np.ndarray, floor: float, envelope: bool = True) -> float:
     return float(np.exp(slope))
 
 
-def _pair_gain(qk, q0, R_b, iters=15, rng=None):
-    """Largest ||Delta utilde||_T / ||Delta ytilde||_T found over input pairs
-    (R_b + dR, R_b), same initial state, by power iteration on the linearisation:
-    dR <- J^T J dR with J dR from the pair and J^T from models.rollout_vjp (Q_K's VJP).
-    Every ratio reported is that of an actual pair."""
-    _, OUT_b, cache = models.rollout(qk, q0, R_b)
-    dR = rng.standard_normal(R_b.shape)
-    scale = 1e-3 * max(1.0, np.linalg.norm(R_b))
-    best = 0.0
-    for _ in range(iters):
-        dR *= scale / np.linalg.norm(dR)
-        _, OUT_a, _ = models.rollout(qk, q0, R_b + dR)
-        dOUT = OUT_a - OUT_b
-        best = max(best, np.linalg.norm(dOUT) / np.linalg.norm(dR))
-        _, _, dR = models.rollout_vjp(None, dOUT, cache)
-        if not np.linalg.norm(dR) > 0:
-            break
-    return best
-
-
-def _hinf(sys: control.StateSpace, n: int = 4000) -> tuple[float, float]:
-    """(H-infinity norm, peak frequency in Hz) of a stable discrete SISO system:
-    |G(e^{jw dt})| from control.frequency_response on a log grid up to Nyquist, then
-    a bounded scalar refinement around the best grid point."""
-    dt = sys.dt
-    nyq = np.pi / dt * (1 - 1e-12)
-    om = np.logspace(-6, np.log10(nyq), n)
-    mag = np.abs(control.frequency_response(sys, om).magnitude).reshape(-1)
-    i = int(np.argmax(mag))
-    lo, hi = om[max(i - 1, 0)], om[min(i + 1, n - 1)]
-    res = minimize_scalar(lambda w: -float(np.abs(sys(np.exp(1j * w * dt))).ravel()[0]),
-                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-10})
-    if -res.fun > mag[i]:
-        return float(-res.fun), float(res.x / (2 * np.pi))
-    return float(mag[i]), float(om[i] / (2 * np.pi))
-
-
-def _hinf_mimo(F: blocks.LinearSS, n: int = 2000) -> float:
-    """max singular value of F(e^{jw}) on a grid over [0, pi] with local refinement
-    (F a discrete LinearSS, dt = 1), via python-control's frequency response."""
-    sys = control.ss(F.A, F.B, F.C, F.D, True)
-    om = np.linspace(0, np.pi, n)
-    resp = control.frequency_response(sys, om)
-    H = resp.complex if hasattr(resp, "complex") else resp.fresp
-    H = np.asarray(H).reshape(F.C.shape[0], F.B.shape[1], n)
-    sv = np.array([np.linalg.norm(H[:, :, k], 2) for k in range(n)])
-    i = int(np.argmax(sv))
-
-    def neg(w):
-        z = np.exp(1j * w)
-        G = F.C @ np.linalg.solve(z * np.eye(F.A.shape[0]) - F.A, F.B) + F.D
-        return -np.linalg.norm(G, 2)
-
-    res = minimize_scalar(neg, bounds=(om[max(i - 1, 0)], om[min(i + 1, n - 1)]),
-                          method="bounded", options={"xatol": 1e-12})
-    return float(max(sv[i], -res.fun))
-
-
 # ---------------------------------------------------------------------------------
 # Theorem 6 / Corollaries 2-3: Q_K reproduces K
 # ---------------------------------------------------------------------------------
 
 def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon):
-    sysm = _lti_system(seed, nx, nu, ny, ky)
+    sysm = rs.converse_lti_system(np.random.default_rng(seed), nx, nu, ny, feedthrough=ky)
+    task, K = sysm.task, sysm.controller
     rng = np.random.default_rng(seed + 1)
-    K = converse.linear_controller(sysm.K)
-    qk = converse.QK(K, sysm.observer, sysm.base)
+    qk = converse.QK(K, task.observer, task.base)
     B = 3
     x0 = rng.standard_normal((nx, B))
     xhat0 = rng.standard_normal((nx, B))            # any value: the copy must match it
     phi0 = rng.standard_normal((K.n_phi, B))
     W = 0.3 * rng.standard_normal((horizon, nx, B))
     V = 0.3 * rng.standard_normal((horizon, ny, B))
-    direct = converse.rollout_controller(sysm.plant, K, x0, phi0, W, V)
-    youla = _youla_u(sysm.plant, sysm.observer, sysm.base, qk, x0, xhat0,
-                     converse.initial_state(qk, xhat0, phi0), W, V)
+    direct = converse.rollout_controller(task.plant, K, x0, phi0, W, V)
+    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     np.testing.assert_allclose(youla.x, direct.x, rtol=0,
@@ -478,7 +136,7 @@ def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon):
     R = rng.standard_normal((horizon, ny, B))
     q0 = rng.standard_normal((qk.sizes[1], B))
     _, OUT = _qk_rollout(qk, q0, R)
-    lin = converse.linear_qk(sysm.K, sysm.observer, sysm.base)
+    lin = converse.linear_qk(sysm.K, task.observer, task.base)
     s, OUT_lin = q0, []
     for t in range(horizon):
         s, r, _ = lin.step(s, R[t])
@@ -486,16 +144,16 @@ def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon):
     assert np.max(np.abs(OUT - np.array(OUT_lin))) <= 1e-10 * max(1, np.abs(OUT).max())
     # Q_K of the base controller itself (K = K_b, realised with its own observer copy)
     # is the zero Youla parameter when both copies start equal.
-    A, Bm, C, L = sysm.observer.A, sysm.observer.B, sysm.observer.C, sysm.observer.L
-    Kx, Ky = sysm.base.Kx, sysm.base.Ky
+    A, Bm, C, L = task.observer.A, task.observer.B, task.observer.C, task.observer.L
+    Kx, Ky = task.base.Kx, task.base.Ky
     Kb_ss = blocks.LinearSS(A + Bm @ Kx - L @ C, L + Bm @ Ky, Kx, Ky)
-    qb = converse.QK(converse.linear_controller(Kb_ss), sysm.observer, sysm.base)
+    qb = converse.QK(converse.linear_controller(Kb_ss), task.observer, task.base)
     xh = rng.standard_normal((nx, B))
     _, OUT_b = _qk_rollout(qb, converse.initial_state(qb, xh, xh), R)
     assert np.max(np.abs(OUT_b)) <= 1e-10 * max(1, np.abs(R).max())
     # The initial condition is required: a wrong copy xhat'_0 changes u.
-    wrong = _youla_u(sysm.plant, sysm.observer, sysm.base, qk, x0, xhat0,
-                     converse.initial_state(qk, xhat0 + 1.0, phi0), W, V)
+    wrong = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0 + 1.0, phi0),
+                     W, V)
     assert _u_error(wrong.u, direct.u) > 1e-6
     return err
 
@@ -523,8 +181,9 @@ def test_thm6_lti_controller_reproduced_slow(seed, nx, nu, ny, ky, horizon):
 
 
 def _check_full_state(seed, nx, nu, horizon):
-    plant, observer, base, K = _full_state_system(seed, nx, nu)
-    qk = converse.QK(K, observer, base)
+    s = rs.converse_state_feedback_system(np.random.default_rng(seed), nx, nu)
+    task, K = s.task, s.controller
+    qk = converse.QK(K, task.observer, task.base)
     rng = np.random.default_rng(seed + 1)
     B = 3
     x0 = rng.standard_normal((nx, B))
@@ -532,10 +191,9 @@ def _check_full_state(seed, nx, nu, horizon):
     phi0 = rng.standard_normal((K.n_phi, B))
     W = 0.1 * rng.standard_normal((horizon, nx, B))
     V = np.zeros((horizon, nx, B))                   # y = x exactly
-    direct = converse.rollout_controller(plant, K, x0, phi0, W, V)
+    direct = converse.rollout_controller(task.plant, K, x0, phi0, W, V)
     assert np.all(np.isfinite(direct.u))
-    youla = _youla_u(plant, observer, base, qk, x0, xhat0,
-                     converse.initial_state(qk, xhat0, phi0), W, V)
+    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     # innovations are ytilde_t = w_{t-1} (eq. state-feedback-innovations), w_{-1} = x_0
@@ -563,8 +221,8 @@ def test_cor2_full_state_controller_reproduced_slow(seed, nx, nu, horizon):
 
 
 def _check_cor3(seed, nx, nu, ny, horizon, eps):
-    s = _tanh_system(seed, nx, nu, ny, eps)
-    qk = converse.QK(s.controller, s.observer, s.base)
+    s = rs.converse_certainty_equivalence_system(np.random.default_rng(seed), nx, nu, ny, eps)
+    qk = converse.QK(s.controller, s.task.observer, s.task.base)
     rng = np.random.default_rng(seed + 1)
     B = 3
     x0 = rng.standard_normal((nx, B))
@@ -572,10 +230,9 @@ def _check_cor3(seed, nx, nu, ny, horizon, eps):
     phi0 = rng.standard_normal((nx, B))
     W = 0.3 * rng.standard_normal((horizon, nx, B))
     V = 0.3 * rng.standard_normal((horizon, ny, B))
-    direct = converse.rollout_controller(s.plant, s.controller, x0, phi0, W, V)
+    direct = converse.rollout_controller(s.task.plant, s.controller, x0, phi0, W, V)
     assert np.all(np.isfinite(direct.u))
-    youla = _youla_u(s.plant, s.observer, s.base, qk, x0, xhat0,
-                     converse.initial_state(qk, xhat0, phi0), W, V)
+    youla = _youla_u(s.task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     return err
@@ -609,19 +266,22 @@ def test_cor3_certainty_equivalence_reproduced_slow(seed, nx, nu, ny, horizon, e
 def _qk_and_certificate(kind, seed, nx, nu, ny):
     """(Q_K, rate rho, metric P, l2-gain bound gamma) for an LTI or a certified tanh case.
 
-    LTI: Q_K's state matrix M (converse.linear_qk), P from (M/r0)^T P (M/r0) - P = -I,
-    rho = r0 sqrt(1 - 1/lmax P); gamma = H-infinity norm of the realisation."""
+    LTI: Q_K's state matrix M (converse.linear_qk) with its metric from
+    random_systems.linear_contraction (P from (M/r0)^T P (M/r0) - P = -I,
+    r0 = (sr(M) + 1)/2, rho = |M|_P); gamma = H-infinity norm of the realisation
+    (analysis.hinf_norm, an upper bound within 1e-9). tanh: the certificate of
+    random_systems.converse_certainty_equivalence_system."""
+    rng = np.random.default_rng(seed)
     if kind == "lti":
-        s = _lti_system(seed, nx, nu, ny, ky=True)
-        qk = converse.QK(converse.linear_controller(s.K), s.observer, s.base)
-        lin = converse.linear_qk(s.K, s.observer, s.base)
-        r0 = 0.5 * (_spectral_radius(lin.A) + 1.0)
-        P = scipy.linalg.solve_discrete_lyapunov((lin.A / r0).T, np.eye(lin.A.shape[0]))
-        P = 0.5 * (P + P.T)
-        rho = r0 * np.sqrt(1.0 - 1.0 / np.linalg.eigvalsh(P)[-1])
-        return qk, rho, P, _hinf_mimo(lin)
-    s = _tanh_system(seed, nx, nu, ny, eps=None)
-    return converse.QK(s.controller, s.observer, s.base), s.rho, s.P, s.gamma
+        s = rs.converse_lti_system(rng, nx, nu, ny, feedthrough=True)
+        qk = converse.QK(s.controller, s.task.observer, s.task.base)
+        lin = converse.linear_qk(s.K, s.task.observer, s.task.base)
+        metric = rs.linear_contraction(lin.A)
+        gamma = analysis.hinf_norm(lin.A, lin.B, lin.C, lin.D, tol=1e-10)
+        return qk, metric.alpha, metric.P, gamma
+    s = rs.converse_certainty_equivalence_system(rng, nx, nu, ny, eps=None)
+    qk = converse.QK(s.controller, s.task.observer, s.task.base)
+    return qk, s.certificate.alpha, s.certificate.P, s.gamma
 
 
 def _check_contracting(kind, seed, nx, nu, ny, horizon):
@@ -652,8 +312,8 @@ def test_qk_contracting(kind, seed, nx, nu, ny):
     """Thm 6: Q_K is contracting. Two Q_K trajectories from random different states
     under the same random ytilde satisfy the certified bound |dq_t|_P <= rho^t |dq_0|_P
     at every t (LTI: P from a Lyapunov equation of Q_K's state matrix; tanh: the
-    quadratic certificate of ``_tanh_system``), and the decay rate fitted to the
-    Euclidean distance is < 1."""
+    quadratic certificate of ``random_systems.converse_certainty_equivalence_system``),
+    and the decay rate fitted to the Euclidean distance is < 1."""
     _check_contracting(kind, seed, nx, nu, ny, horizon=300)
 
 
@@ -674,7 +334,7 @@ def _check_lipschitz(kind, seed, nx, nu, ny, horizons):
     gains = []
     for horizon in horizons:
         R_b = rng.standard_normal((horizon, ny, 1))
-        gains.append(_pair_gain(qk, q0, R_b, rng=rng))
+        gains.append(analysis.model_incremental_gain(qk, q0, R_b, rng))
     assert all(g > 0 for g in gains)
     tol = 1e-6 if kind == "lti" else 0.0
     assert max(gains) <= gamma * (1 + tol), (gains, gamma)
@@ -706,8 +366,9 @@ def test_qk_lipschitz_slow(kind, seed, nx, nu, ny):
 # ---------------------------------------------------------------------------------
 
 def _check_gradcheck(seed, nx, nu, ny):
-    s = _tanh_system(seed, nx, nu, ny, eps=0.5)
-    qk = converse.QK(s.controller, s.observer, s.base)
+    s = rs.converse_certainty_equivalence_system(np.random.default_rng(seed), nx, nu, ny,
+                                                 eps=0.5)
+    qk = converse.QK(s.controller, s.task.observer, s.task.base)
     rng = np.random.default_rng(seed + 4)
     B = 2
     nq = qk.sizes[1]
@@ -724,7 +385,7 @@ def _check_gradcheck(seed, nx, nu, ny):
     assert err_step < GRAD_TOL, err_step
     # Whole closed loop with Q_K inside (plant, observer, base, Q_K): directional check
     # of closed_loop.rollout_vjp w.r.t. the initial LoopState.
-    task = cl.Task(s.plant, s.observer, s.base, blocks.QuadraticCost(np.eye(nx), np.eye(nu)))
+    task = s.task
     horizon = 15
     W = 0.1 * rng.standard_normal((horizon, nx, B))
     V = 0.1 * rng.standard_normal((horizon, ny, B))
@@ -771,23 +432,30 @@ def _w2_gd(m_p: float) -> control.StateSpace:
     return control.series(cp.base_loop(m_p)[1, 0], W2)
 
 
+def _w2_gd_peak(m_p: float) -> tuple[float, float]:
+    """(||W2 G_d||_inf, peak frequency in Hz) at pole mass m_p (analysis.hinf_peak)."""
+    G = _w2_gd(m_p)
+    return analysis.hinf_peak(G.A, G.B, G.C, G.D, dt=G.dt)
+
+
 PROP2_MASSES = np.array([0.14, 0.2, 0.275, 0.35])
 
 
 def test_prop2_hinf_norm():
-    """Spec 4.4: ||W2 G_d||_inf computed with python-control's frequency response is
-    0.56251 to 4 digits (rel 1e-4), worst at m_p = 0.35 with the peak at 0.344 Hz (to
-    1e-3 Hz); at every test mass it is <= that value, and the base loop G_Delta is
-    stable (spectral radius < 1) there, as Proposition 2 assumes."""
-    n14, _ = _hinf(_w2_gd(0.14))
-    n35, f35 = _hinf(_w2_gd(0.35))
+    """Spec 4.4: ||W2 G_d||_inf computed on a dense frequency grid with a 1-D
+    refinement (analysis.hinf_peak) is 0.56251 to 4 digits (rel 1e-4), worst at
+    m_p = 0.35 with the peak at 0.344 Hz (to 1e-3 Hz); at every test mass it is <= that
+    value, and the base loop G_Delta is stable (spectral radius < 1) there, as
+    Proposition 2 assumes."""
+    n14, _ = _w2_gd_peak(0.14)
+    n35, f35 = _w2_gd_peak(0.35)
     norm = max(n14, n35)
     assert norm == n35
     assert abs(norm / cp.HINF_DY_FILT - 1) < 1e-4, norm
     assert abs(f35 - 0.344) < 1e-3
     for m in PROP2_MASSES:
-        assert _hinf(_w2_gd(m))[0] <= norm * (1 + 1e-9)
-        assert _spectral_radius(cp.base_loop(m).A) < 1
+        assert _w2_gd_peak(m)[0] <= norm * (1 + 1e-9)
+        assert spectral_radius(cp.base_loop(m).A) < 1
 
 
 def _cartpole_closed_loop_matrix(m_p: float, Aq, Bq, Cq, Dq) -> np.ndarray:
@@ -828,7 +496,7 @@ def _check_linear_small_gain(seed, nx):
     gamma = cp.GAMMA_YOULA                                    # 0.95 / 0.56251
     p = ren.LipschitzREN.init(1, nx, 0, 1, gamma=gamma, rng=rng)
     e, _ = ren.direct_to_explicit(p)
-    radii = [_spectral_radius(_cartpole_closed_loop_matrix(m, e.A, e.B2, e.C2, e.D22))
+    radii = [spectral_radius(_cartpole_closed_loop_matrix(m, e.A, e.B2, e.C2, e.D22))
              for m in cp.masses(64)]
     assert max(radii) < 1.0, max(radii)
     return max(radii)
@@ -843,7 +511,7 @@ def test_prop2_linear_small_gain(seed, nx):
     has spectral radius > 1 at m_p = 0.35."""
     _check_linear_small_gain(seed, nx)
     d = _delay_qbar(CONTRAST_DELAY, CONTRAST_PRODUCT / cp.HINF_DY_FILT)
-    assert _spectral_radius(_cartpole_closed_loop_matrix(0.35, d.A, d.B2, d.C2, d.D22)) > 1
+    assert spectral_radius(_cartpole_closed_loop_matrix(0.35, d.A, d.B2, d.C2, d.D22)) > 1
 
 
 @pytest.mark.slow
@@ -885,8 +553,8 @@ PROP2_HORIZON = 6000
 
 def _check_ren_contracting(seed, activation, nx, nv):
     rng = np.random.default_rng(seed)
-    gamma = 0.95 / _hinf(_w2_gd(0.35))[0]
-    assert gamma * _hinf(_w2_gd(0.35))[0] < 1
+    gamma = 0.95 / _w2_gd_peak(0.35)[0]
+    assert gamma * _w2_gd_peak(0.35)[0] < 1
     p = ren.LipschitzREN.init(1, nx, nv, 1, gamma=gamma, rng=rng, activation=activation)
     m, _ = models.prepare(p)
     D, floor = _cartpole_distances(m, PROP2_HORIZON, seed + 1)

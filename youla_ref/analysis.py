@@ -19,6 +19,9 @@ function                  what it measures
 ``incremental_gain``      ||z^a - z^b||_T / ||d^a - d^b||_T, z = [x; u], d = [w; v]
 ``gain_attack``           gradient ascent of that ratio on the input pair, using
                           ``rollout_noise_vjp`` (our BPTT with the noise cotangents)
+``model_incremental_gain``  ||out^a - out^b||_T / ||r^a - r^b||_T of a model alone (a
+                          learned Q or the converse Q_K), by power iteration with the
+                          model's own BPTT (``models.rollout_vjp``)
 ``dtube_check``           Definition 5: |dchi_t| against kappa alpha^t + gamma1 ||d||_{t-1,inf}
 ========================= ==========================================================
 
@@ -32,7 +35,11 @@ Certificates and constants
 ``lemma1_constants``      (rho, tau) of Lemma 1 ``lem:additive-d`` (proofs.tex)
 ``lemma1_bound``          the right-hand side of eq. (exp-conv-dist1)
 ``observer_error_bound``  the right-hand side of eq. ``eqn:obsv-err-bound``
-``hinf_norm``             H-infinity norm of a discrete LTI system (python-control)
+``hinf_norm``             H-infinity norm of a discrete LTI system (python-control),
+                          returned as a safe upper bound
+``hinf_peak``             peak gain of a discrete LTI system and its frequency (dense
+                          grid plus a 1-D refinement: a lower estimate of the norm)
+``spectral_radius``       max |eig(M)|, the Schur-stability test of linear loops
 ========================= ==========================================================
 
 Symbols (B = batch, T = horizon; signals are columns, trajectories time-first)
@@ -68,7 +75,8 @@ __all__ = ["Record", "record", "stack_state", "record_pair", "trajectory_distanc
            "rollout_noise_vjp", "incremental_gain", "GainAttack", "gain_attack",
            "DTubeCheck", "dtube_check", "running_sup", "RENBounds", "ren_bounds",
            "Cascade", "cascade_certificate", "lemma1_constants", "lemma1_bound",
-           "observer_error_bound", "hinf_norm", "sym_sqrt"]
+           "observer_error_bound", "hinf_norm", "hinf_peak", "spectral_radius",
+           "model_incremental_gain", "sym_sqrt"]
 
 
 # ---------------------------------------------------------------------------------
@@ -421,6 +429,49 @@ def gain_attack(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
     return GainAttack(np.sqrt(R), *d, np.stack(history))
 
 
+def model_incremental_gain(m: Any, q0: np.ndarray, R: np.ndarray, rng: np.random.Generator,
+                           iterations: int = 15, relative_step: float = 1e-3) -> float:
+    """Largest ||out^a - out^b||_T / ||r^a - r^b||_T found over input pairs of a model.
+
+    The model alone, not a closed loop (Definition 3, ``dfn:lipschitz``, for a map
+    r -> out such as a learned Q or the converse Q_K : ytilde -> utilde): both
+    trajectories start from the same state q0, with inputs r^b = R and r^a = R + dR.
+    The direction dR follows power iteration on the linearisation at R,
+    dR <- J^T J dR, where J dR is the output difference of the actual pair and J^T is
+    the model's own BPTT (:func:`models.rollout_vjp`); before each pair dR is rescaled
+    to ``relative_step`` max(1, ||R||), small enough to stay near the linearisation.
+    Every ratio kept is that of an actual pair, so the result is a *lower* bound on
+    the model's incremental l2 gain over this horizon.
+
+    Parameters
+    ----------
+    m : evaluable model (from :func:`models.prepare`; e.g. a ``converse.QK``)
+    q0 : (nq, B) common initial state
+    R : (T, n_in, B) base input sequence r^b
+    rng : draws the initial direction dR
+    iterations : power-iteration steps (one pair each)
+    relative_step : ||dR|| / max(1, ||R||)
+
+    Returns
+    -------
+    gain : float, with norms over time, channels and batch together (a batch of B
+        columns is one pair of stacked signals)
+    """
+    _, OUT_b, cache = models.rollout(m, q0, R)
+    dR = rng.standard_normal(R.shape)                       # (T, n_in, B)
+    scale = relative_step * max(1.0, np.linalg.norm(R))
+    best = 0.0
+    for _ in range(iterations):
+        dR *= scale / np.linalg.norm(dR)
+        _, OUT_a, _ = models.rollout(m, q0, R + dR)
+        dOUT = OUT_a - OUT_b                                # J dR, (T, n_out, B)
+        best = max(best, np.linalg.norm(dOUT) / np.linalg.norm(dR))
+        _, _, dR = models.rollout_vjp(None, dOUT, cache)    # J^T J dR
+        if not np.linalg.norm(dR) > 0:                      # zero gain (or nan): stop
+            break
+    return float(best)
+
+
 # ---------------------------------------------------------------------------------
 # Definition 5: the d-tube test
 # ---------------------------------------------------------------------------------
@@ -693,23 +744,44 @@ def observer_error_bound(t: np.ndarray, x_tilde0: Any, d_sup: np.ndarray, alpha_
 
 
 # ---------------------------------------------------------------------------------
-# H-infinity norms (python-control)
+# Spectral radius and H-infinity norms (python-control)
 # ---------------------------------------------------------------------------------
 
+def spectral_radius(M: np.ndarray) -> float:
+    """max |eig(M)| of a square M (0 for an empty one): M is Schur stable iff < 1."""
+    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+
+
+def _sigma_max(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
+               z: np.ndarray) -> np.ndarray:
+    """sigma_max(C (z I - A)^-1 B + D) at each point of z (K,): shape (K,)."""
+    n = A.shape[0]
+    zI_A = z[:, None, None] * np.eye(n) - A                      # (K, n, n)
+    G = C @ np.linalg.solve(zI_A, np.broadcast_to(B, (z.size,) + B.shape)) + D  # (K, p, m)
+    return np.linalg.norm(G, 2, axis=(-2, -1))
+
+
 def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
-              n_grid: int = 256) -> float:
+              n_grid: int = 256, tol: float = 1e-7) -> float:
     """H-infinity norm (= l2 gain) of the stable discrete system (A, B, C, D), dt = 1.
 
     Computed with ``control.system_norm(..., 'inf', method='scipy')`` on a square-padded
     copy (that routine sizes its identity by the number of outputs, so a non-square D
     fails; zero inputs or outputs do not change the norm). Its bisection result is
-    raised by its relative tolerance, and never returned below the largest singular
-    value on a frequency grid (a lower bound), so the value is safe as an upper bound.
+    raised by 10 times its relative tolerance ``tol``, and never returned below the
+    largest singular value on a frequency grid of ``n_grid`` points (a lower bound), so
+    the value is safe as an upper bound, at most about 10 ``tol`` above the norm.
+
+    Parameters
+    ----------
+    A (n, n), B (n, m), C (p, n), D (p, m) : the system, A Schur stable
+    n_grid : points of the lower-bound grid on [0, pi]
+    tol : relative tolerance of the bisection
     """
     import control
 
     A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=np.float64)) for M in (A, B, C, D))
-    if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+    if spectral_radius(A) >= 1.0:
         raise ValueError("hinf_norm needs a stable A")
     p, m = D.shape
     if p > m:
@@ -718,11 +790,51 @@ def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
     elif m > p:
         C = np.vstack([C, np.zeros((m - p, C.shape[1]))])
         D = np.vstack([D, np.zeros((m - p, m))])
-    tol = 1e-7
     value = float(control.system_norm(control.ss(A, B, C, D, True), "inf", tol=tol,
                                       method="scipy")) * (1.0 + 10 * tol)
-    omega = np.linspace(0.0, np.pi, n_grid)
-    n = A.shape[0]
-    grid = max(_norm2(C @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - A, B) + D)
-               for w in omega)
+    unit_circle = np.exp(1j * np.linspace(0.0, np.pi, n_grid))
+    grid = float(np.max(_sigma_max(A, B, C, D, unit_circle)))
     return max(value, grid)
+
+
+def hinf_peak(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
+              dt: float = 1.0, n_grid: int = 4000) -> tuple[float, float]:
+    """Peak gain max_w sigma_max(G(e^{j w dt})) of a stable discrete system, and where.
+
+    A logarithmic grid of w from 1e-6 rad/s to just below Nyquist pi/dt (fine at low
+    frequency, where a finely sampled plant has its peaks: the cart-pole's 0.34 Hz at
+    dt = 0.02 s), then a bounded 1-D refinement (``scipy.optimize.minimize_scalar``)
+    between the neighbours of the best grid point. The gain is a *lower* estimate of
+    the H-infinity norm, exact to the refinement's tolerance when the grid brackets the
+    peak; :func:`hinf_norm` gives a safe upper bound but not the frequency.
+
+    Parameters
+    ----------
+    A (n, n), B (n, m), C (p, n), D (p, m) : the system, A Schur stable
+    dt : sampling time in seconds (1: frequencies in cycles per sample)
+    n_grid : grid points
+
+    Returns
+    -------
+    gain : float
+    frequency : float, in Hz (w / 2 pi)
+    """
+    from scipy.optimize import minimize_scalar
+
+    A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=np.float64)) for M in (A, B, C, D))
+    if spectral_radius(A) >= 1.0:
+        raise ValueError("hinf_peak needs a stable A")
+    nyquist = np.pi / dt * (1 - 1e-12)
+    omega = np.logspace(-6, np.log10(nyquist), n_grid)            # rad/s
+    gains = _sigma_max(A, B, C, D, np.exp(1j * omega * dt))
+    i = int(np.argmax(gains))
+    lo, hi = omega[max(i - 1, 0)], omega[min(i + 1, n_grid - 1)]
+
+    def minus_gain(w: float) -> float:
+        return -float(_sigma_max(A, B, C, D, np.exp(1j * np.array([w * dt])))[0])
+
+    res = minimize_scalar(minus_gain, bounds=(lo, hi), method="bounded",
+                          options={"xatol": 1e-10})
+    if -res.fun > gains[i]:
+        return float(-res.fun), float(res.x / (2 * np.pi))
+    return float(gains[i]), float(omega[i] / (2 * np.pi))

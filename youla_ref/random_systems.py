@@ -20,6 +20,23 @@ generator                   plant / observer / base controller     assumptions i
                             u = -K y
 =========================== ====================================== =====================
 
+For the converse results (Theorem 6, Corollaries 2-3; :mod:`youla_ref.converse`) three
+more generators add a controller K for Q_K to reproduce, as a :class:`ConverseSystem`:
+
+===================================== ============================================ ==========
+generator                             loop and K                                   paper
+===================================== ============================================ ==========
+``converse_lti_system``               ``lti_system`` (optional random Ky) and a    Thm 1.2,
+                                      perturbed LQG K (``stabilising_lti_          Cor 3
+                                      controller``)
+``converse_certainty_equivalence_``   x+ = A x + eps_f E tanh(F x) + B u + w,      Cor 3,
+``system``                            certainty-equivalence base and K, u =        Thm 6
+                                      -K_K xhat_K + eps_k G2 tanh(G1 xhat_K);
+                                      optionally Q_K's certificate
+``converse_state_feedback_system``    ``state_feedback_system`` and a dynamic      Cor 2
+                                      nonlinear K reading y = x
+===================================== ============================================ ==========
+
 Certificates are quadratic metrics: :class:`Contraction` (P, alpha) states
 |dzeta_{t+1}|_P <= alpha |dzeta_t|_P for any common input, |z|_P = sqrt(z^T P z), with
 Euclidean overshoot beta = sqrt(cond P). The nonlinear part E tanh(F x) is scaled so
@@ -54,16 +71,18 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
-from . import analysis, closed_loop, lqg, ren, tree
-from .analysis import RENBounds, sym_sqrt
-from .blocks import T, BaseController, LinearObserver, LinearPlant, QuadraticCost
+from . import analysis, closed_loop, converse, lqg, ren, tree
+from .analysis import RENBounds, spectral_radius, sym_sqrt
+from .blocks import T, BaseController, LinearObserver, LinearPlant, LinearSS, QuadraticCost
 
 __all__ = ["TanhMap", "NonlinearPlant", "NonlinearObserver", "StateFeedbackObserver",
            "Contraction", "linear_contraction", "contracting_map", "random_ren",
            "LTISystem", "lti_system",
            "PartiallyObservedSystem", "partially_observed_system",
            "stable_partially_observed_system", "StateFeedbackSystem",
-           "state_feedback_system", "DTubeConstants"]
+           "state_feedback_system", "DTubeConstants", "ConverseSystem",
+           "stabilising_lti_controller", "converse_lti_system",
+           "converse_certainty_equivalence_system", "converse_state_feedback_system"]
 
 
 def _norm2(M: np.ndarray) -> float:
@@ -80,7 +99,11 @@ class TanhCache(NamedTuple):
 
 @dataclass(frozen=True)
 class TanhMap:
-    """f(x) = A x + E tanh(F x). A (nx, nx), E (nx, nf), F (nf, nx)."""
+    """f(x) = A x + E tanh(F x). A (nx, nx), E (nx, nf), F (nf, nx).
+
+    The map may be rectangular, A (n_out, nx) and E (n_out, nf): a static nonlinear
+    feedback u = -K x + E tanh(F x), as in the converse generators.
+    """
 
     A: np.ndarray
     E: np.ndarray
@@ -231,9 +254,19 @@ def _random_A(rng: np.random.Generator, n: int, radius: tuple[float, float]) -> 
     return A * rng.uniform(*radius) / r
 
 
-def _lqg(A, B, C):
-    K = lqg.lqr_gain(A, B, np.eye(A.shape[0]), np.eye(B.shape[1]))
-    L = lqg.predictor_gain(A, C, np.eye(A.shape[0]), np.eye(C.shape[0]))
+def _weights(rng: np.random.Generator | None, n: int, m: int, floor: float = 0.1):
+    """LQR or Kalman weights (Q (n, n), R (m, m)): identities without ``rng``, else
+    random G G^T / size + floor I (a generic design rather than the textbook one)."""
+    if rng is None:
+        return np.eye(n), np.eye(m)
+    G, H = rng.standard_normal((n, n)), rng.standard_normal((m, m))
+    return G @ G.T / n + floor * np.eye(n), H @ H.T / m + floor * np.eye(m)
+
+
+def _lqg(A, B, C, rng: np.random.Generator | None = None):
+    """(K, L): LQR gain and Kalman predictor gain of (A, B, C), weights from _weights."""
+    K = lqg.lqr_gain(A, B, *_weights(rng, A.shape[0], B.shape[1]))
+    L = lqg.predictor_gain(A, C, *_weights(rng, A.shape[0], C.shape[0]))
     return K, L
 
 
@@ -360,18 +393,22 @@ class LTISystem:
 
 
 def lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
-               radius: tuple[float, float] = (0.6, 1.3)) -> LTISystem:
+               radius: tuple[float, float] = (0.6, 1.3), random_weights: bool = False
+               ) -> LTISystem:
     """A random LTI plant x+ = A x + B u + w, y = C x + v with an LQG base controller.
 
     A has spectral radius drawn from ``radius`` (possibly unstable); K = LQR(I, I) and
     L = Kalman predictor(I, I) from :mod:`youla_ref.lqg`, so A - BK and A - LC are
-    Schur stable (Theorem 1's hypotheses). Base controller u = -K xhat (Kx = -K, Ky = 0);
-    observer xhat+ = A xhat + B u + L (y - C xhat). Cost x^T x + u^T u (a placeholder).
+    Schur stable (Theorem 1's hypotheses). With ``random_weights`` the four weights are
+    random positive definite matrices G G^T / n + 0.1 I instead (drawn after C), so the
+    base controller is a generic LQG design. Base controller u = -K xhat (Kx = -K,
+    Ky = 0); observer xhat+ = A xhat + B u + L (y - C xhat). Cost x^T x + u^T u (a
+    placeholder).
     """
     A = _random_A(rng, nx, radius)
     B = rng.standard_normal((nx, nu))
     C = rng.standard_normal((ny, nx))
-    K, L = _lqg(A, B, C)
+    K, L = _lqg(A, B, C, rng if random_weights else None)
     task = closed_loop.Task(LinearPlant(A, B, np.eye(nx), C), LinearObserver(A, B, C, L),
                             BaseController(-K, np.zeros((nu, ny))),
                             QuadraticCost(np.eye(nx), np.eye(nu)), "random-lti")
@@ -631,11 +668,13 @@ class StateFeedbackSystem:
 
 
 def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | None = None,
-                          share: float = 0.5, radius: tuple[float, float] = (0.6, 1.3)
-                          ) -> StateFeedbackSystem:
+                          share: float = 0.5, radius: tuple[float, float] = (0.6, 1.3),
+                          random_weights: bool = False) -> StateFeedbackSystem:
     """A random full-state-feedback nonlinear plant for Theorem 2.
 
-    x+ = A x + E tanh(F x) + B u + w, y = x (v = 0). K = LQR(A, B), base u = -K y
+    x+ = A x + E tanh(F x) + B u + w, y = x (v = 0). K = LQR(A, B) with identity
+    weights, or with ``random_weights`` random positive definite ones (as in
+    :func:`lti_system`, drawn after B); base u = -K y
     (Kx = 0, Ky = -K). The base loop x+ = (A - BK) x + E tanh(F x) has Jacobian
     A - BK + E J F; E is scaled so |P^(1/2) E| |F P^(-1/2)| takes ``share`` of
     1 - |A - BK|_P: contracting, and Lipschitz in (w, utilde), with k Lipschitz
@@ -646,7 +685,7 @@ def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | 
     nf = nx if nf is None else nf
     A = _random_A(rng, nx, radius)
     B = rng.standard_normal((nx, nu))
-    K = lqg.lqr_gain(A, B, np.eye(nx), np.eye(nu))
+    K = lqg.lqr_gain(A, B, *_weights(rng if random_weights else None, nx, nu))
     E0 = rng.standard_normal((nx, nf))
     F = rng.standard_normal((nf, nx))
     E0, F = E0 / _norm2(E0), F / _norm2(F)
@@ -659,3 +698,191 @@ def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | 
                             BaseController(np.zeros((nu, nx)), -K),
                             QuadraticCost(I, np.eye(nu)), "random-state-feedback")
     return StateFeedbackSystem(task, f, B, K, Contraction(lin.P, lin.alpha + scale * per))
+
+
+# ---------------------------------------------------------------------------------
+# (d) Controllers K for the converse construction (Theorem 6, Corollaries 2-3)
+# ---------------------------------------------------------------------------------
+
+class ConverseSystem(NamedTuple):
+    """A Youla loop and a controller K that Q_K (:class:`converse.QK`) should reproduce.
+
+    Where a generator is meant for checking the converse identity, its base controller
+    meets A1 (checked by a spectral radius or a certificate): without it the identity
+    still holds algebraically, but round-off grows like the base loop's unstable mode
+    (:mod:`youla_ref.converse` docstring). The one exception is
+    :func:`converse_certainty_equivalence_system` with ``eps=None``, whose nonlinearity
+    is sized for Q_K's own certificate instead.
+    """
+
+    task: closed_loop.Task                # plant, observer O, base controller K_b
+    controller: converse.Controller       # K
+    K: LinearSS | None = None             # K's realisation, when K is LTI
+    certificate: Contraction | None = None  # Q_K: |dq_{t+1}|_P <= alpha |dq_t|_P
+    gamma: float | None = None            # certified incremental l2 gain of Q_K
+
+
+def _unit(M: np.ndarray) -> np.ndarray:
+    return M / _norm2(M)
+
+
+def stabilising_lti_controller(rng: np.random.Generator, A: np.ndarray, B: np.ndarray,
+                               C: np.ndarray, perturb: float = 0.3) -> LinearSS:
+    """A random LTI controller K that stabilises x+ = A x + B u, y = C x.
+
+    An LQG design with random weights (as :func:`lti_system` with ``random_weights``)
+    in predictor form, phi+ = (A - B K_K - L_K C) phi + L_K y, u = -K_K phi, whose
+    realisation (A_K, B_K, C_K and a zero D_K) is moved by ``perturb`` times random
+    directions; the perturbation is halved until the loop of K with the plant,
+    [[A + B D_K C, B C_K], [B_K C, A_K]], has spectral radius < 0.999 (after 60
+    halvings the unperturbed LQG K, stabilising by the separation principle).
+
+    Parameters
+    ----------
+    A (nx, nx), B (nx, nu), C (ny, nx) : the plant
+
+    Returns
+    -------
+    LinearSS with A_K (nx, nx), B_K (nx, ny), C_K (nu, nx), D_K (nu, ny)
+    """
+    K_K, L_K = _lqg(A, B, C, rng)
+    lqg_K = [A - B @ K_K - L_K @ C, L_K, -K_K, np.zeros((B.shape[1], C.shape[0]))]
+    directions = [rng.standard_normal(M.shape) for M in lqg_K]
+    scale = perturb
+    for _ in range(60):
+        AK, BK, CK, DK = (M + scale * d for M, d in zip(lqg_K, directions))
+        if spectral_radius(np.block([[A + B @ DK @ C, B @ CK], [BK @ C, AK]])) < 0.999:
+            return LinearSS(AK, BK, CK, DK)
+        scale /= 2
+    return LinearSS(*lqg_K)
+
+
+def converse_lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
+                        feedthrough: bool = False, radius: tuple[float, float] = (0.5, 1.3)
+                        ) -> ConverseSystem:
+    """An LTI loop and a random stabilising LTI K (Theorem 6 with f linear: Thm 1.2).
+
+    The loop is :func:`lti_system` with random LQG weights (plant spectral radius in
+    ``radius``, possibly unstable). With ``feedthrough`` the base controller also reads
+    y, u = -K_b xhat + Ky y with Ky = 0.3 N(0, 1) halved until A - B K_b + B Ky C has
+    spectral radius < 0.999 (A1; 0 after 60 halvings): the round-off mismatch
+    e = xhat - xhat' of the loop's observer and Q_K's copy obeys
+    e+ = (A - B K_b + B Ky C) e. K is :func:`stabilising_lti_controller`.
+    """
+    lin = lti_system(rng, nx, nu, ny, radius=radius, random_weights=True)
+    Ky = np.zeros((nu, ny))
+    if feedthrough:
+        Ky = 0.3 * rng.standard_normal((nu, ny))
+        for _ in range(60):
+            if spectral_radius(lin.A - lin.B @ lin.K + lin.B @ Ky @ lin.C) < 0.999:
+                break
+            Ky = 0.5 * Ky
+        else:
+            Ky = np.zeros((nu, ny))
+    K = stabilising_lti_controller(rng, lin.A, lin.B, lin.C)
+    task = dataclasses.replace(lin.task, base=BaseController(-lin.K, Ky),
+                               name="random-lti-converse")
+    return ConverseSystem(task, converse.linear_controller(K), K=K)
+
+
+def converse_certainty_equivalence_system(rng: np.random.Generator, nx: int, nu: int,
+                                          ny: int, eps: float | None = None, nh: int = 2,
+                                          radius: tuple[float, float] = (0.5, 1.2)
+                                          ) -> ConverseSystem:
+    """Nonlinear partially observed plant with certainty-equivalence base and K (Cor 3).
+
+    Plant x+ = A x + eps_f E tanh(F x) + B u + w, y = C x + v, with the linear part and
+    the base LQG gains (K_b, L_b) of :func:`lti_system` (random weights, spectral radius
+    in ``radius``) and |E| = |F| = 1 (nx, nx). Base: observer xhat+ = f(xhat) + B u +
+    L_b (y - C xhat), u = -K_b xhat. K: its own observer xhat_K+ = f(xhat_K) + B u +
+    L_K (y - C xhat_K) and u = k(xhat_K) = -K_K xhat_K + eps_k G2 tanh(G1 xhat_K), with
+    a second random-weight LQG (K_K, L_K) and |G1| = |G2| = 1 (G1 (nh, nx)).
+
+    With a number ``eps``: eps_k = eps, and eps_f = min(eps, cap) with the cap making
+    the model under the base feedback, x+ = f(x) - B K_b x, certifiably contracting
+    (the part of A1 that keeps the round-off mismatch between the loop's observer and
+    Q_K's copy from growing): |P^1/2 eps_f E| |F P^-1/2| = (1 - |A - B K_b|_P)/2 in the
+    metric of ``lti_system``'s base certificate. No Q_K certificate.
+
+    With ``eps=None`` the eps are set so that Q_K is certifiably contracting with a
+    computed gain bound. Q_K's state z = [xhat'; phi] has Jacobian M + Delta with
+    M = [[A, -B K_K], [L_K C, A - B K_K - L_K C]] (Schur by separation) and
+    Delta = E_z J F_z, J diagonal in [0, 1] (tanh' along the mean-value path),
+    E_z = [[eps_f E, 0, eps_k B G2], [0, eps_f E, eps_k B G2]],
+    F_z = [[F, 0], [0, F], [0, G1]]. With P, alpha = |M|_P from
+    :func:`linear_contraction`, |Delta|_P <= |P^1/2 E_z| |F_z P^-1/2|; taking
+    eps_f = eps_k |B G2| = s with s chosen so that this bound is (1 - alpha)/2 gives the
+    rate rho = (1 + alpha)/2. Inputs enter as [L_b; L_K] ytilde and the output is
+    utilde = k(phi) + K_b xhat', so the l2 gain from ytilde-pairs to utilde-pairs with
+    the same initial state is <= gamma = c g/(1 - rho) (Young's inequality), with
+    g = |P^1/2 [L_b; L_K]| and c = |[K_b, -K_K] P^-1/2| + eps_k |[0, G1] P^-1/2|.
+
+    Returns
+    -------
+    ConverseSystem with ``certificate`` = (P, rho) and ``gamma`` when ``eps`` is None
+    """
+    lin = lti_system(rng, nx, nu, ny, radius=radius, random_weights=True)
+    A, B, C, K_b, L_b = lin.A, lin.B, lin.C, lin.K, lin.L
+    E, F = _unit(rng.standard_normal((nx, nx))), _unit(rng.standard_normal((nx, nx)))
+    G1, G2 = _unit(rng.standard_normal((nh, nx))), _unit(rng.standard_normal((nu, nh)))
+    K_K, L_K = _lqg(A, B, C, rng)
+    certificate, gamma = None, None
+    if eps is None:
+        M = np.block([[A, -B @ K_K], [L_K @ C, A - B @ K_K - L_K @ C]])
+        qk = linear_contraction(M)
+        BG2 = _unit(B @ G2)                                     # eps_k B G2 = s BG2
+        Z, Zh = np.zeros((nx, nx)), np.zeros((nh, nx))
+        E_z = np.block([[E, Z, BG2], [Z, E, BG2]])              # (2 nx, 2 nx + nh), s = 1
+        F_z = np.block([[F, Z], [Z, F], [Zh, G1]])              # (2 nx + nh, 2 nx)
+        per = _with_nonlinearity(qk, M, E_z, F_z).alpha - qk.alpha
+        s = 0.5 * (1.0 - qk.alpha) / per
+        eps_f, eps_k = s, s / _norm2(B @ G2)
+        rho = qk.alpha + s * per
+        _, Pmh = sym_sqrt(qk.P)
+        c = _norm2(np.hstack([K_b, -K_K]) @ Pmh) + eps_k * _norm2(np.hstack([Zh, G1]) @ Pmh)
+        gamma = c * qk.gain(np.vstack([L_b, L_K])) / (1.0 - rho)
+        certificate = Contraction(qk.P, rho)
+    else:
+        per = _with_nonlinearity(lin.base, A - B @ K_b, E, F).alpha - lin.base.alpha
+        eps_f, eps_k = min(eps, 0.5 * (1.0 - lin.base.alpha) / per), eps
+    f = TanhMap(A, eps_f * E, F)
+    k = TanhMap(-K_K, eps_k * G2, G1)                           # u = k(xhat_K)
+    controller = converse.certainty_equivalence_controller(NonlinearObserver(f, B, C, L_K),
+                                                           k.apply, k.apply_vjp, nu)
+    task = dataclasses.replace(lin.task, plant=NonlinearPlant(f, B, np.eye(nx), C),
+                               observer=NonlinearObserver(f, B, C, L_b),
+                               name="random-ce-converse")
+    return ConverseSystem(task, controller, certificate=certificate, gamma=gamma)
+
+
+def converse_state_feedback_system(rng: np.random.Generator, nx: int, nu: int,
+                                   radius: tuple[float, float] = (0.5, 1.2)
+                                   ) -> ConverseSystem:
+    """A full-state nonlinear loop and a dynamic nonlinear K reading y = x (Cor 2).
+
+    The loop is :func:`state_feedback_system` (random LQR weights, spectral radius in
+    ``radius``): observer xhat+ = f(y) + B u, static base u = -K y (Kx = 0, Ky = -K),
+    base loop certifiably contracting (A1). K has n_phi in {1, 2, 3} states:
+    phi+ = A_K phi + B_K y, u = -K y + C_K phi + 0.3 G2 tanh(G1 y), with A_K of spectral
+    radius 0.8, C_K = 0.3 N(0, 1), G1 (2, nx), G2 (nu, 2) standard normal.
+    """
+    sf = state_feedback_system(rng, nx, nu, radius=radius, random_weights=True)
+    n_phi = int(rng.integers(1, 4))
+    AK = _random_A(rng, n_phi, (0.8, 0.8))
+    BK, CK = rng.standard_normal((n_phi, nx)), 0.3 * rng.standard_normal((nu, n_phi))
+    G1, G2 = rng.standard_normal((2, nx)), rng.standard_normal((nu, 2))
+    dynamic = converse.linear_controller(LinearSS(AK, BK, CK, np.zeros((nu, nx))))
+    static = TanhMap(-sf.K, 0.3 * G2, G1)                       # -K y + 0.3 G2 tanh(G1 y)
+
+    def h_K(phi, y):
+        u_phi, _ = dynamic.h_K(phi, y)
+        u_y, cache = static.apply(y)
+        return u_phi + u_y, cache
+
+    def h_K_vjp(u_bar, cache):
+        phi_bar, _ = dynamic.h_K_vjp(u_bar, None)                # C_K^T u_bar (D_K = 0)
+        return phi_bar, static.apply_vjp(u_bar, cache)
+
+    controller = converse.Controller(dynamic.f_K, dynamic.f_K_vjp, h_K, h_K_vjp, n_phi,
+                                     nx, nu)
+    return ConverseSystem(sf.task, controller)
