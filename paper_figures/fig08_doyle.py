@@ -54,7 +54,7 @@ def compute(scale: str) -> dict:
                                    checkpoints=s["checkpoints"])
         runs[arch] = train.train(task, cl.Policy(arch), theta0, rngs, config, None,
                                  label=f"[fig8 {arch}] ")
-        rngs = _generators(runs[arch].rng_states)           # the training generators continue
+        rngs = train.generators(runs[arch].rng_states)      # the training generators continue
     # reference costs per seed (spec 3.7), continuing each training generator
     draws = [doyle.sample_reference_draw(r, s["ref_batch"], s["episode"]) for r in rngs]
     x0 = np.stack([d.x0 for d in draws])                    # (S, 2, B)
@@ -85,15 +85,6 @@ def compute(scale: str) -> dict:
         "wall_seconds": np.array(time.perf_counter() - t0),
         "config": dict(scale=scale, **s),
     }
-
-
-def _generators(states) -> list[np.random.Generator]:
-    out = []
-    for st in states:
-        g = np.random.Generator(np.random.PCG64())
-        g.bit_generator.state = st
-        out.append(g)
-    return out
 
 
 def _rollout(task, arch, theta, x0, W, V):

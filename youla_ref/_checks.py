@@ -47,3 +47,40 @@ def check_signal(name: str, a: Any, n: int, lead: tuple[int, ...], batch: int | 
         want = lead + (n, "batch" if batch is None else batch)
         got = getattr(a, "shape", type(a).__name__)
         raise ValueError(f"{name} must have shape {want}, got {got}")
+
+
+def check_fields(kind: str, p: Any, shapes: dict) -> None:
+    """Every array field ``name`` of ``p`` has ``shapes[name]``, is float64 and finite
+    (fields holding None are absent and skipped); ValueError naming the field."""
+    for name, shape in shapes.items():
+        a = getattr(p, name)
+        if a is None:
+            continue
+        if not isinstance(a, np.ndarray) or a.shape != shape:
+            got = getattr(a, "shape", type(a).__name__)
+            raise ValueError(f"{kind} field {name} must have shape {shape}, got {got}")
+        if a.dtype != np.float64:
+            raise ValueError(f"{kind} field {name} must be float64, got {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{kind} field {name} has non-finite entries")
+
+
+def draw_models(draw_one, rng: Any, ensemble: int | None) -> dict:
+    """Fields of one model, or of ``ensemble`` models stacked on a leading axis.
+
+    ``draw_one(generator) -> dict of arrays (or None for absent fields)``. ``rng`` is one
+    numpy Generator, or with an ensemble of S either one Generator (the S models drawn
+    one after the other) or a sequence of S Generators (one per seed).
+    """
+    if ensemble is None:
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
+        return draw_one(rng)
+    S = check_size("ensemble", ensemble, 1)
+    rngs = [rng] * S if isinstance(rng, np.random.Generator) else \
+        (list(rng) if isinstance(rng, (list, tuple)) else [])
+    if len(rngs) != S or not all(isinstance(g, np.random.Generator) for g in rngs):
+        raise ValueError(f"with ensemble={S}, rng must be a Generator or {S} Generators")
+    draws = [draw_one(g) for g in rngs]
+    return {k: (None if draws[0][k] is None else np.stack([d[k] for d in draws]))
+            for k in draws[0]}

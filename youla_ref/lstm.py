@@ -46,7 +46,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from ._checks import check_signal, check_size
+from ._checks import check_fields, check_signal, check_size, draw_models
 from .ren import T, fold_time
 
 __all__ = [
@@ -137,18 +137,7 @@ def init(nu: int, nh: int, ny: int, rng: Any, *, zero_output: bool = True,
         bx (*lead, 4 nh, 1), by (*lead, ny, 1) with lead = () or (S,).
     """
     nu, nh, ny = check_size("nu", nu, 1), check_size("nh", nh, 1), check_size("ny", ny, 1)
-    if ensemble is None:
-        if not isinstance(rng, np.random.Generator):
-            raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
-        fields = _init_one(nu, nh, ny, rng)
-    else:
-        S = check_size("ensemble", ensemble, 1)
-        rngs = [rng] * S if isinstance(rng, np.random.Generator) else \
-            (list(rng) if isinstance(rng, (list, tuple)) else [])
-        if len(rngs) != S or not all(isinstance(g, np.random.Generator) for g in rngs):
-            raise ValueError(f"with ensemble={S}, rng must be a Generator or {S} Generators")
-        draws = [_init_one(nu, nh, ny, g) for g in rngs]
-        fields = {k: np.stack([d[k] for d in draws]) for k in draws[0]}
+    fields = draw_models(lambda g: _init_one(nu, nh, ny, g), rng, ensemble)
     if zero_output:
         fields["C"] = np.zeros_like(fields["C"])
         fields["by"] = np.zeros_like(fields["by"])
@@ -164,14 +153,7 @@ def _validate(p: LSTM) -> None:
             raise ValueError(f"LSTM field {f.name} must be an array with at least 2 axes")
     if p.nh < 1 or p.nu < 1 or p.ny < 1:
         raise ValueError(f"LSTM sizes must be >= 1, got nu={p.nu}, nh={p.nh}, ny={p.ny}")
-    for name, shape in p.expected_shapes().items():
-        a = getattr(p, name)
-        if a.shape != shape:
-            raise ValueError(f"LSTM field {name} must have shape {shape}, got {a.shape}")
-        if a.dtype != np.float64:
-            raise ValueError(f"LSTM field {name} must be float64, got {a.dtype}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"LSTM field {name} has non-finite entries")
+    check_fields("LSTM", p, p.expected_shapes())
 
 
 def state_size(p: LSTM) -> int:

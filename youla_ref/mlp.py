@@ -57,7 +57,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from ._checks import check_signal, check_size
+from ._checks import check_fields, check_signal, check_size, draw_models
 from .ren import T, fold_time
 from .tree import static
 
@@ -159,18 +159,7 @@ def init(nu: int, widths: Sequence[int], ny: int, rng: Any, *, delays: int = 10,
         raise ValueError(f"widths must be two hidden widths (n1, n2), got {widths!r}")
     n1, n2 = (check_size(f"widths[{k}]", w, 1) for k, w in enumerate(widths))
     nz = delays * (nu + ny)
-    if ensemble is None:
-        if not isinstance(rng, np.random.Generator):
-            raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
-        fields = _init_one(nz, n1, n2, ny, rng)
-    else:
-        S = check_size("ensemble", ensemble, 1)
-        rngs = [rng] * S if isinstance(rng, np.random.Generator) else \
-            (list(rng) if isinstance(rng, (list, tuple)) else [])
-        if len(rngs) != S or not all(isinstance(g, np.random.Generator) for g in rngs):
-            raise ValueError(f"with ensemble={S}, rng must be a Generator or {S} Generators")
-        draws = [_init_one(nz, n1, n2, ny, g) for g in rngs]
-        fields = {k: np.stack([d[k] for d in draws]) for k in draws[0]}
+    fields = draw_models(lambda g: _init_one(nz, n1, n2, ny, g), rng, ensemble)
     if zero_output:
         fields["W3"] = np.zeros_like(fields["W3"])
         fields["b3"] = np.zeros_like(fields["b3"])
@@ -191,14 +180,7 @@ def _validate(p: MLP) -> None:
                          f"{p.W1.shape[-1]} columns for delays={p.delays}, ny={p.ny}")
     if min(p.widths) < 1 or p.ny < 1:
         raise ValueError(f"MLP sizes must be >= 1, got widths={p.widths}, ny={p.ny}")
-    for name, shape in p.expected_shapes().items():
-        a = getattr(p, name)
-        if a.shape != shape:
-            raise ValueError(f"MLP field {name} must have shape {shape}, got {a.shape}")
-        if a.dtype != np.float64:
-            raise ValueError(f"MLP field {name} must be float64, got {a.dtype}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"MLP field {name} has non-finite entries")
+    check_fields("MLP", p, p.expected_shapes())
 
 
 def state_size(p: MLP) -> int:

@@ -45,7 +45,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from ._checks import check_signal, check_size
+from ._checks import check_fields, check_signal, check_size, draw_models
 from .tree import static
 
 __all__ = [
@@ -392,20 +392,7 @@ def _init(cls, config: RENConfig, rng: Any, init: str, zero_output: bool) -> Dir
     init : "random" (Glorot) or "long_memory" (Cholesky-style, spec Sec. 6.2).
     zero_output : output exactly 0 for every state and input (spec Sec. 4.8).
     """
-    if rng is None:
-        raise ValueError("rng must be a numpy Generator (np.random.default_rng(seed))")
-    S = config.ensemble
-    if S is None:
-        if not isinstance(rng, np.random.Generator):
-            raise ValueError("rng must be a numpy Generator")
-        fields = _init_one(config, rng, init)
-    else:
-        rngs = [rng] * S if isinstance(rng, np.random.Generator) else list(rng)
-        if len(rngs) != S or not all(isinstance(r, np.random.Generator) for r in rngs):
-            raise ValueError(f"with ensemble={S}, rng must be a Generator or {S} Generators")
-        draws = [_init_one(config, r, init) for r in rngs]
-        fields = {k: (None if draws[0][k] is None else np.stack([dr[k] for dr in draws]))
-                  for k in draws[0]}
+    fields = draw_models(lambda g: _init_one(config, g, init), rng, config.ensemble)
     names = [f.name for f in dataclasses.fields(DirectREN) if f.name != "config"]
     p = cls(**{k: fields.get(k) for k in names}, config=config)
     return set_zero_output(p) if zero_output else p
@@ -443,17 +430,7 @@ def _validate(p: DirectREN) -> None:
     """Shapes and finiteness of direct parameters; ValueError naming the field."""
     if not isinstance(p, DirectREN):
         raise ValueError(f"expected REN direct parameters, got {type(p).__name__}")
-    for name, shape in p.expected_shapes().items():
-        a = getattr(p, name)
-        if a is None:
-            continue
-        if not isinstance(a, np.ndarray) or a.shape != shape:
-            got = getattr(a, "shape", type(a).__name__)
-            raise ValueError(f"REN field {name} must have shape {shape}, got {got}")
-        if a.dtype != np.float64:
-            raise ValueError(f"REN field {name} must be float64, got {a.dtype}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"REN field {name} has non-finite entries")
+    check_fields("REN", p, p.expected_shapes())
 
 
 # ---------------------------------------------------------------------------------

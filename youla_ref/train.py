@@ -32,7 +32,7 @@ import numpy as np
 from . import closed_loop, models, optim, tree
 
 __all__ = ["TrainConfig", "TestSet", "TrainState", "TrainingError", "train", "test_cost",
-           "save_state", "load_state", "stack_draws", "select_seed"]
+           "save_state", "load_state", "stack_draws", "select_seed", "generators"]
 
 
 @dataclass(frozen=True)
@@ -168,11 +168,7 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
                            loop_state=None, epoch=0)
     S = _n_seeds(state.theta)
     lead_axes = 0 if S is None else 1
-    rng_list = []
-    for st in state.rng_states:
-        g = np.random.Generator(np.random.PCG64())
-        g.bit_generator.state = st
-        rng_list.append(g)
+    rng_list = generators(state.rng_states)
     schedule = optim.step_schedule(config.learning_rate, config.epochs, config.drop_fractions)
     last_epoch = config.epochs if until is None else min(until, config.epochs)
     t_start = time.perf_counter()
@@ -290,6 +286,17 @@ def load_state(path: str | Path, theta_template: Any) -> TrainState:
                           epoch=int(z["epoch"]), train_loss=list(z["train_loss"]),
                           test_epochs=[int(e) for e in z["test_epochs"]],
                           test_cost=list(z["test_cost"]), checkpoints=checkpoints)
+
+
+def generators(states: Sequence[dict]) -> list[np.random.Generator]:
+    """PCG64 Generators continuing from saved ``bit_generator.state`` dicts (e.g. a
+    TrainState's ``rng_states``), so a second run can continue the training generators."""
+    out = []
+    for st in states:
+        g = np.random.Generator(np.random.PCG64())
+        g.bit_generator.state = st
+        out.append(g)
+    return out
 
 
 def select_seed(theta: Any, s: int) -> Any:
