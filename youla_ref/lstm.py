@@ -47,7 +47,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from ._checks import check_fields, check_signal, check_size, draw_models
-from .ren import T, fold_time
+from .ren import T, stack_time
 
 __all__ = [
     "LSTM", "StepCache", "StepAux", "init", "state_size", "sigmoid",
@@ -274,7 +274,7 @@ def step_vjp_params(caches: Sequence[StepCache], auxes: Sequence[StepAux]) -> LS
     """Parameter part of the adjoint, summed over the steps and the batch.
 
     The per-step arrays are stacked and time is folded into the columns
-    (:func:`youla_ref.ren.fold_time`), so each parameter costs one matrix product:
+    (:func:`youla_ref.ren.stack_time`), so each parameter costs one matrix product:
 
         A_bar = sum z_bar h^T,  B_bar = sum z_bar r^T,  bx_bar = sum z_bar,
         C_bar = sum out_bar h+^T,  by_bar = sum out_bar.
@@ -294,7 +294,7 @@ def step_vjp_params(caches: Sequence[StepCache], auxes: Sequence[StepAux]) -> LS
                          f"got {len(caches)} caches and {len(auxes)} auxes")
 
     def folded(arrays: list) -> np.ndarray:
-        return fold_time(np.stack(arrays))                             # (*lead, n, T*batch)
+        return stack_time(arrays)                                      # (*lead, n, T*batch)
 
     Z_bar = folded([a.z_bar for a in auxes])
     OUT_bar = folded([a.out_bar for a in auxes])

@@ -58,7 +58,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from ._checks import check_fields, check_signal, check_size, draw_models
-from .ren import T, fold_time
+from .ren import T, stack_time
 from .tree import static
 
 __all__ = [
@@ -298,7 +298,7 @@ def step_vjp_params(caches: Sequence[StepCache], auxes: Sequence[StepAux]) -> ML
     """Parameter part of the adjoint, summed over the steps and the batch.
 
     The per-step arrays are stacked and time is folded into the columns
-    (:func:`youla_ref.ren.fold_time`), so each parameter costs one matrix product:
+    (:func:`youla_ref.ren.stack_time`), so each parameter costs one matrix product:
 
         W1_bar = sum a1_bar z^T,  W2_bar = sum a2_bar h1^T,  W3_bar = sum a3_bar h2^T,
         b_k_bar = sum a_k_bar.
@@ -317,7 +317,7 @@ def step_vjp_params(caches: Sequence[StepCache], auxes: Sequence[StepAux]) -> ML
                          f"got {len(caches)} caches and {len(auxes)} auxes")
 
     def folded(arrays: list) -> np.ndarray:
-        return fold_time(np.stack(arrays))                             # (*lead, n, T*batch)
+        return stack_time(arrays)                                      # (*lead, n, T*batch)
 
     def cols(a: np.ndarray) -> np.ndarray:
         return np.sum(a, axis=-1, keepdims=True)

@@ -32,7 +32,8 @@ import numpy as np
 from . import closed_loop, models, optim, tree
 
 __all__ = ["TrainConfig", "TestSet", "TrainState", "TrainingError", "train", "test_cost",
-           "save_state", "load_state", "stack_draws", "select_seed", "generators"]
+           "save_state", "load_state", "stack_draws", "select_seed", "generators",
+           "advance_generators", "train_resumable"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ class TrainState:
     test_epochs: list = field(default_factory=list)    # epochs at which tests ran (0 = before training)
     test_cost: list = field(default_factory=list)      # per test: (S,) costs
     checkpoints: dict = field(default_factory=dict)    # epoch -> theta
+    skipped: list = field(default_factory=list)        # (epoch, seed index) updates skipped
 
 
 class TrainingError(RuntimeError):
@@ -142,7 +144,7 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
           rngs: Sequence[np.random.Generator] | np.random.Generator, config: TrainConfig,
           test: TestSet | None = None, *, state: TrainState | None = None,
           until: int | None = None, progress: Callable[[str], None] | None = print,
-          label: str = "") -> TrainState:
+          label: str = "", nonfinite: str = "raise") -> TrainState:
     """Train ``theta0`` (optionally an ensemble of S models) and return the final state.
 
     Parameters
@@ -152,12 +154,20 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
     state : resume from this TrainState (``theta0`` and ``rngs`` are then ignored)
     until : stop after this epoch (default ``config.epochs``), e.g. to test resuming
     progress : callable for progress lines (None = silent), at most every few seconds
+    nonfinite : ``"raise"`` (default) or ``"skip"``. With "skip" (experiments.md Sec. 7,
+        the black-box runs), a seed whose loss or gradient is not finite keeps its
+        parameters and Adam moments unchanged for that epoch; the pair (epoch, seed
+        index) is appended to ``state.skipped``. The Adam step counter is shared by
+        the ensemble and still advances, so a skipped seed's later bias corrections
+        differ slightly from a separate run's.
 
     Raises
     ------
-    TrainingError : non-finite loss or gradient, naming the epoch and seed; its
-        ``state`` attribute is the last good state.
+    TrainingError : non-finite loss or gradient (with ``nonfinite="raise"``), naming
+        the epoch and seed; its ``state`` attribute is the last good state.
     """
+    if nonfinite not in ("raise", "skip"):
+        raise ValueError(f"nonfinite must be 'raise' or 'skip', got {nonfinite!r}")
     if state is None:
         S = _n_seeds(theta0)
         rng_list = [rngs] if isinstance(rngs, np.random.Generator) else list(rngs)
@@ -194,20 +204,29 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
         divisor = config.episode if (config.last_window_bug and last_window) else None
         loss, grad, state_T = closed_loop.loss_and_grad(task, policy, state.theta, loop_state,
                                                         W, V, loss_divisor=divisor)
-        bad = _first_bad_seed(loss, grad, S)
-        if bad is not None:
+        bad = _bad_seeds(loss, grad, S)
+        if bad.size and (nonfinite == "raise" or S is None):
             raise TrainingError(f"{label}non-finite loss or gradient at epoch {k}, "
-                                f"seed index {bad}", state)
+                                f"seed index {int(bad[0])}", state)
+        if bad.size:        # skip: zero the bad seeds' gradients, restore them after Adam
+            grad = tree.tree_map(lambda g: _zero_rows(g, bad), grad)
         try:
             grad = optim.clip_per_array(grad, config.clip, ensemble_axes=lead_axes)
         except FloatingPointError as err:
             raise TrainingError(f"{label}epoch {k}: {err}", state) from None
         theta, adam = optim.adam_update(state.theta, grad, state.adam, schedule(k))
+        if bad.size:
+            theta = tree.tree_map(lambda new, old: _restore_rows(new, old, bad), theta, state.theta)
+            adam = optim.AdamState(
+                m=tree.tree_map(lambda new, old: _restore_rows(new, old, bad), adam.m, state.adam.m),
+                v=tree.tree_map(lambda new, old: _restore_rows(new, old, bad), adam.v, state.adam.v),
+                tau=adam.tau)
         state = dataclasses.replace(
             state, theta=theta, adam=adam, epoch=k,
             loop_state=None if last_window else state_T,
             rng_states=[r.bit_generator.state for r in rng_list],
-            train_loss=state.train_loss + [np.array(loss)])
+            train_loss=state.train_loss + [np.array(loss)],
+            skipped=state.skipped + [(k, int(b)) for b in bad])
         if k in config.checkpoints:
             state.checkpoints[k] = tree.copy(theta)
         now = time.perf_counter()
@@ -222,15 +241,80 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
     return state
 
 
-def _first_bad_seed(loss: np.ndarray, grad: Any, S: int | None) -> int | None:
-    """Index of the first seed with a non-finite loss or gradient (0 without ensemble)."""
+def _bad_seeds(loss: np.ndarray, grad: Any, S: int | None) -> np.ndarray:
+    """Indices of the seeds with a non-finite loss or gradient ([0] without ensemble)."""
     loss = np.asarray(loss)
     ok = np.isfinite(loss) if S is not None else np.array([np.isfinite(loss)])
     for _, a in tree.leaves(grad):
         fin = np.isfinite(a)
         ok = ok & (fin.reshape(fin.shape[0], -1).all(axis=1) if S is not None else fin.all())
-    bad = np.flatnonzero(~np.atleast_1d(ok))
-    return int(bad[0]) if bad.size else None
+    return np.flatnonzero(~np.atleast_1d(ok))
+
+
+def _zero_rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    out = np.array(a)
+    out[rows] = 0.0
+    return out
+
+
+def _restore_rows(new: np.ndarray, old: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    out = np.array(new)
+    out[rows] = old[rows]
+    return out
+
+
+def advance_generators(task: closed_loop.Task, config: TrainConfig,
+                       rngs: Sequence[np.random.Generator], epochs: int | None = None) -> None:
+    """Consume, in place, exactly the draws :func:`train` makes from ``rngs`` in
+    ``epochs`` epochs (default ``config.epochs``), without simulating anything.
+
+    Training draws depend only on the config, never on the parameters: x0 at every
+    episode start, then the window's noise. So when several architectures share one
+    continuing training generator per seed (experiments.md Sec. 5.3), the generator a
+    later architecture starts from is known in advance, and the architectures can be
+    trained independently (in parallel, or resumed in any order) with the same result.
+    """
+    epochs = config.epochs if epochs is None else epochs
+    for k in range(1, epochs + 1):
+        for r in rngs:
+            if (k - 1) % config.windows_per_episode == 0:
+                task.sample_x0(r, config.batch)
+            task.sample_noise(r, config.batch, config.window)
+
+
+def train_resumable(path: str | Path, task: closed_loop.Task, policy: closed_loop.Policy,
+                    theta0: Any, rngs: Sequence[np.random.Generator] | np.random.Generator,
+                    config: TrainConfig, test: TestSet | None = None, *,
+                    save_every: int = 50, progress: Callable[[str], None] | None = print,
+                    label: str = "", nonfinite: str = "raise") -> TrainState:
+    """:func:`train`, saved to ``path`` every ``save_every`` epochs and resumed from it.
+
+    If ``path`` exists it must hold a run of the same ``config`` (else ValueError: delete
+    it to start again); training continues from its last saved epoch, so an interrupted
+    run loses at most ``save_every`` epochs, and a finished one returns at once. The
+    result is bitwise the same as one uninterrupted :func:`train` call.
+    """
+    path = Path(path)
+    if save_every < 1:
+        raise ValueError(f"save_every must be >= 1, got {save_every}")
+    state = None
+    wanted = json.loads(json.dumps(dataclasses.asdict(config)))
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            saved = json.loads(str(z["config"]))
+        if saved != wanted:
+            raise ValueError(f"{path} holds a run with a different configuration "
+                             f"({saved} != {wanted}); delete it to start again")
+        state = load_state(path, theta0)
+        if progress is not None and state.epoch < config.epochs:
+            progress(f"{label}resuming from epoch {state.epoch} ({path})")
+    while state is None or state.epoch < config.epochs:
+        done = 0 if state is None else state.epoch
+        state = train(task, policy, theta0, rngs, config, test, state=state,
+                      until=min(config.epochs, done + save_every), progress=progress,
+                      label=label, nonfinite=nonfinite)
+        save_state(path, state, config)
+    return state
 
 
 # ---------------------------------------------------------------------------------
@@ -253,6 +337,7 @@ def save_state(path: str | Path, state: TrainState, config: TrainConfig | None =
         "test_epochs": np.array(state.test_epochs, dtype=np.int64),
         "test_cost": np.array(state.test_cost, dtype=np.float64),
         "checkpoint_epochs": np.array(sorted(state.checkpoints), dtype=np.int64),
+        "skipped": np.array(state.skipped, dtype=np.int64).reshape(-1, 2),
         "config": np.array(json.dumps(dataclasses.asdict(config) if config else {})),
     }
     for k in sorted(state.checkpoints):
@@ -285,7 +370,9 @@ def load_state(path: str | Path, theta_template: Any) -> TrainState:
                           rng_states=json.loads(str(z["rng_states"])), loop_state=loop,
                           epoch=int(z["epoch"]), train_loss=list(z["train_loss"]),
                           test_epochs=[int(e) for e in z["test_epochs"]],
-                          test_cost=list(z["test_cost"]), checkpoints=checkpoints)
+                          test_cost=list(z["test_cost"]), checkpoints=checkpoints,
+                          skipped=[(int(e), int(b)) for e, b in z["skipped"]]
+                          if "skipped" in z else [])
 
 
 def generators(states: Sequence[dict]) -> list[np.random.Generator]:

@@ -1,0 +1,197 @@
+"""The cart-pole training runs behind Figs 10-13 (experiments.md Secs. 5.3-5.5, 7).
+
+Every cart-pole figure reads the same trained models, so they are trained once here,
+saved under ``<out>/cartpole_runs/`` and resumed from there:
+
+* the five architectures of Sec. 5.1 (``yr``, ``lr``, ``nf``, ``fr``, ``fl``), all seeds
+  as one ensemble per architecture (Figs 10, 11, 12, and the Youla band of Fig 13);
+* the black-box reconstruction of Sec. 7 (``bb_mlp``, ``bb_lstm``), one ensemble of all
+  seeds per learning rate of the sweep (Fig 13).
+
+Per seed, the five architectures are created from one training generator in the order
+yr, lr, nf, fr, fl, and then trained in that order, continuing the same generator
+(Sec. 5.3). Because training draws do not depend on the parameters,
+:func:`youla_ref.train.advance_generators` gives each architecture its starting
+generator directly, so the runs are independent: they can go in parallel
+(``--workers``) and be resumed in any order, with the numbers of the sequential run.
+The black-box runs use a fresh generator per seed (our choice: no reference code).
+
+Each run is a :func:`youla_ref.train.train_resumable` file, saved every
+``save_every`` epochs: interrupting the command (or ``python -m paper_figures fig10``)
+and running it again continues from the last save; finished runs are not redone.
+
+    python -m paper_figures.cartpole_runs --scale paper --workers 2     # all runs
+    python -m paper_figures.cartpole_runs --scale paper yr fl           # some runs
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from youla_ref import closed_loop as cl
+from youla_ref import train
+from youla_ref.systems import cartpole as cp
+
+from .common import DEFAULT_OUT, SCALES, check_scale
+
+MAIN_ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl")    # creation and training order (Sec. 5.3)
+BLACK_BOX = ("bb_mlp", "bb_lstm")
+LABELS = {"yr": "Youla-γREN", "lr": "Youla-γREN (linear)", "nf": "Youla-γREN (no filter)",
+          "fr": "Residual-γREN", "fl": "Residual-LSTM", "bb_mlp": "black-box MLP",
+          "bb_lstm": "black-box LSTM"}
+
+# learning rate and drop fractions per architecture (Sec. 5.3; Sec. 7 for black-box)
+SCHEDULES = {"yr": (1e-3, (0.5, 0.875)), "lr": (1e-3, (0.5, 0.875)), "fr": (1e-3, (0.5, 0.875)),
+             "nf": (1e-3, (0.75, 0.875)), "fl": (1e-2, (0.75, 0.875))}
+BLACK_BOX_DROPS = (0.75, 0.875)
+
+# Sec. 5.3-5.5 and 7 (paper); the quick scale keeps windows, episodes, the test-set
+# construction, the model sizes and the drop fractions, with fewer seeds, epochs,
+# masses and learning rates (Sec. 0.14).
+SETTINGS = {
+    "paper": dict(seeds=(0, 1, 2, 5, 6, 7), epochs=1600, batch=64, window=200, episode=800,
+                  test_every=5, test_horizon=1600, save_every=25, progress_seconds=60.0,
+                  bb_learning_rates=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2)),
+    "quick": dict(seeds=(0, 2), epochs=16, batch=16, window=200, episode=800,
+                  test_every=4, test_horizon=1600, save_every=8, progress_seconds=10.0,
+                  bb_learning_rates=(1e-3, 1e-2)),
+}
+BEST_SEED = 2          # the authors' "particular policies" (Sec. 5.5)
+TEST_SEED = 1
+
+
+def settings(scale: str) -> dict:
+    return SETTINGS[check_scale(scale)]
+
+
+def run_keys(scale: str, black_box: bool = True) -> list[str]:
+    """Every run of a scale: the five architectures, then ``bb_*_lr<rate>``."""
+    keys = list(MAIN_ARCHITECTURES)
+    if black_box:
+        keys += [bb_key(a, lr) for a in BLACK_BOX for lr in settings(scale)["bb_learning_rates"]]
+    return keys
+
+
+def bb_key(architecture: str, learning_rate: float) -> str:
+    return f"{architecture}_lr{learning_rate:g}"
+
+
+def parse_key(key: str) -> tuple[str, float, tuple[float, ...]]:
+    """key -> (architecture, learning rate, drop fractions)."""
+    if key in SCHEDULES:
+        return (key,) + SCHEDULES[key]
+    arch, _, rate = key.partition("_lr")
+    if arch not in BLACK_BOX or not rate:
+        raise ValueError(f"unknown cart-pole run {key!r}: expected one of {MAIN_ARCHITECTURES} "
+                         f"or bb_mlp_lr<rate> / bb_lstm_lr<rate>")
+    return arch, float(rate), BLACK_BOX_DROPS
+
+
+def config(scale: str, key: str) -> train.TrainConfig:
+    s = settings(scale)
+    _, rate, drops = parse_key(key)
+    return train.TrainConfig(epochs=s["epochs"], batch=s["batch"], window=s["window"],
+                             episode=s["episode"], learning_rate=rate, drop_fractions=drops,
+                             test_every=s["test_every"],
+                             progress_seconds=s["progress_seconds"])
+
+
+def task(scale: str) -> cl.Task:
+    """The training plant: one evenly spaced mass per batch column (Sec. 4.1)."""
+    return cp.task(cp.masses(settings(scale)["batch"]))
+
+
+def test_set(scale: str, horizon: int | None = None) -> train.TestSet:
+    """The training-time test set (Sec. 5.4): test seed 1, the batch's masses."""
+    s = settings(scale)
+    data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"] if horizon is None else horizon)
+    return train.TestSet(data.x0, data.W, data.V)
+
+
+test_set.__test__ = False
+
+
+def initial(scale: str, key: str) -> tuple[cl.Policy, Any, list[np.random.Generator]]:
+    """(policy, zero-output theta0, training generators at the start of this run)."""
+    arch, _, _ = parse_key(key)
+    seeds = settings(scale)["seeds"]
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    S = len(seeds)
+    if arch in BLACK_BOX:
+        policy, theta = cp.architecture(arch, rngs, ensemble=S)
+        return policy, theta, rngs
+    made = {name: cp.architecture(name, rngs, ensemble=S) for name in MAIN_ARCHITECTURES}
+    for earlier in MAIN_ARCHITECTURES[:MAIN_ARCHITECTURES.index(arch)]:
+        train.advance_generators(task(scale), config(scale, earlier), rngs)
+    policy, theta = made[arch]
+    return policy, theta, rngs
+
+
+def run_path(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT) -> Path:
+    return Path(out_dir) / "cartpole_runs" / f"{scale}_{key}.npz"
+
+
+def trained(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
+            progress=print) -> tuple[cl.Policy, train.TrainState]:
+    """Train (or resume, or just load) one run; returns (policy, final TrainState)."""
+    s = settings(scale)
+    policy, theta0, rngs = initial(scale, key)
+    arch = parse_key(key)[0]
+    state = train.train_resumable(
+        run_path(scale, key, out_dir), task(scale), policy, theta0, rngs, config(scale, key),
+        test_set(scale), save_every=s["save_every"], progress=progress,
+        label=f"[cartpole {key}] ", nonfinite="skip" if arch in BLACK_BOX else "raise")
+    return policy, state
+
+
+def best_model(scale: str, state: train.TrainState) -> Any:
+    """The seed-2 model of an ensemble (Sec. 5.5)."""
+    return train.select_seed(state.theta, list(settings(scale)["seeds"]).index(BEST_SEED))
+
+
+def _train_one(args: tuple[str, str, str]) -> tuple[str, float]:
+    scale, key, out_dir = args
+    t0 = time.perf_counter()
+    trained(scale, key, out_dir, progress=lambda line: print(line, flush=True))
+    return key, time.perf_counter() - t0
+
+
+def train_all(scale: str, keys: list[str] | None = None, out_dir: Path | str = DEFAULT_OUT,
+              workers: int = 1) -> dict[str, float]:
+    """Train every run in ``keys`` (default all), ``workers`` runs at a time.
+
+    Returns the wall seconds spent on each run in this call (0 for finished ones).
+    """
+    keys = run_keys(scale) if keys is None else list(keys)
+    for key in keys:
+        parse_key(key)                                   # fail early on a bad name
+    jobs = [(scale, key, str(out_dir)) for key in keys]
+    if workers <= 1:
+        return dict(map(_train_one, jobs))
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        return dict(pool.imap_unordered(_train_one, jobs))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("keys", nargs="*", help="runs (default: all), e.g. yr fl bb_lstm_lr0.001")
+    parser.add_argument("--scale", choices=SCALES, default="paper")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--no-black-box", action="store_true",
+                        help="only the five architectures of Sec. 5.1")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    keys = args.keys or run_keys(args.scale, black_box=not args.no_black_box)
+    t0 = time.perf_counter()
+    for key, seconds in train_all(args.scale, keys, args.out, args.workers).items():
+        print(f"[cartpole] {key}: {seconds / 60:.1f} min")
+    print(f"[cartpole] all done in {(time.perf_counter() - t0) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
