@@ -106,6 +106,90 @@ def test_non_finite_loss_stops_with_epoch_and_seed():
     assert np.all(np.isfinite(tree.flatten(info.value.state.theta)))
 
 
+def _exploding_task(seed_to_explode: int, from_call: int):
+    """Doyle task whose noise overflows for one seed's generator from a given draw on."""
+    base = doyle.task()
+    calls = {}
+
+    def noise(rng, batch, horizon):
+        key = int(rng.bit_generator.state["state"]["inc"])   # the stream, not the object
+        calls[key] = calls.get(key, 0) + 1
+        W, V = doyle.sample_window_noise(rng, batch, horizon)
+        return (W * 1e200 if key == seed_to_explode and calls[key] >= from_call else W), V
+
+    return cl.Task(base.plant, base.observer, base.base, base.cost, "exploding",
+                   base.sample_x0, noise)
+
+
+def test_non_finite_skip_keeps_the_bad_seed_and_trains_the_others():
+    """experiments.md Sec. 7: with nonfinite="skip", the seed whose window overflows keeps
+    its parameters and moments for that epoch (recorded in ``skipped``), and the other
+    seed trains exactly as it would alone."""
+    rngs = [np.random.default_rng(s) for s in (3, 4)]
+    bad_inc = int(rngs[1].bit_generator.state["state"]["inc"])
+    task = _exploding_task(bad_inc, from_call=3)
+    theta = doyle.policy_model(rngs, ensemble=2)
+    cfg = train.TrainConfig(**{**CFG.__dict__, "epochs": 4, "checkpoints": ()})
+    before = train.train(task, cl.Policy("youla"), theta, rngs, cfg, None, progress=None, until=2)
+    with np.errstate(over="ignore", invalid="ignore"):
+        st = train.train(task, cl.Policy("youla"), theta, rngs, cfg, None, state=before,
+                         progress=None, nonfinite="skip")
+    assert st.skipped == [(3, 1), (4, 1)]     # its noise overflows from epoch 3 on
+    for a, b in zip(tree.flatten(tree.tree_map(lambda x: x[1], st.theta)),
+                    tree.flatten(tree.tree_map(lambda x: x[1], before.theta))):
+        assert a == b
+    np.testing.assert_array_equal(tree.flatten(tree.tree_map(lambda x: x[1], st.adam.m)),
+                                  tree.flatten(tree.tree_map(lambda x: x[1], before.adam.m)))
+    alone = _run(seeds=(3,), cfg=cfg)
+    np.testing.assert_allclose(tree.flatten(tree.tree_map(lambda x: x[0], st.theta)),
+                               tree.flatten(alone.theta), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="nonfinite"):
+        train.train(task, cl.Policy("youla"), theta, rngs, cfg, None, progress=None,
+                    nonfinite="ignore")
+
+
+def test_advance_generators_replays_exactly_the_training_draws():
+    """Sec. 5.3: the next architecture's generator is known without training the first."""
+    rng = np.random.default_rng(5)
+    first, second = doyle.policy_model(rng), doyle.policy_model(rng)
+    st1 = train.train(doyle.task(), cl.Policy("youla"), first, rng, CFG, None, progress=None)
+    sequential = train.train(doyle.task(), cl.Policy("youla"), second,
+                             train.generators(st1.rng_states)[0], CFG, None, progress=None)
+    rng = np.random.default_rng(5)
+    doyle.policy_model(rng)
+    second_again = doyle.policy_model(rng)
+    train.advance_generators(doyle.task(), CFG, [rng])
+    assert rng.bit_generator.state == st1.rng_states[0]
+    parallel = train.train(doyle.task(), cl.Policy("youla"), second_again, rng, CFG, None,
+                           progress=None)
+    _assert_same_state(parallel, sequential)
+
+
+def test_train_resumable_continues_and_refuses_another_config(tmp_path):
+    full = _run()
+    path = tmp_path / "run.npz"
+    rng = np.random.default_rng(0)
+    theta = doyle.policy_model(rng)
+    # an "interrupted" run: what train_resumable left after its first save (epoch 4)
+    partial = train.train(doyle.task(), cl.Policy("youla"), theta, rng, CFG, _doyle_test_set(),
+                          until=4, progress=None)
+    train.save_state(path, partial, CFG)
+    lines = []
+    resumed = train.train_resumable(path, doyle.task(), cl.Policy("youla"), theta,
+                                    np.random.default_rng(0), CFG, _doyle_test_set(),
+                                    save_every=4, progress=lines.append)
+    assert any("resuming from epoch 4" in s for s in lines)
+    _assert_same_state(resumed, full)
+    again = train.train_resumable(path, doyle.task(), cl.Policy("youla"), theta,
+                                  np.random.default_rng(0), CFG, _doyle_test_set(),
+                                  progress=None)          # finished: loaded, not redone
+    _assert_same_state(again, full)
+    other = train.TrainConfig(**{**CFG.__dict__, "learning_rate": 1e-3})
+    with pytest.raises(ValueError, match="different configuration"):
+        train.train_resumable(path, doyle.task(), cl.Policy("youla"), theta,
+                              np.random.default_rng(0), other, None, progress=None)
+
+
 def test_progress_lines():
     lines = []
     rng = np.random.default_rng(0)
