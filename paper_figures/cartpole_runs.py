@@ -34,15 +34,15 @@ from typing import Any
 import numpy as np
 
 from youla_ref import closed_loop as cl
-from youla_ref import train
+from youla_ref import models, train
 from youla_ref.systems import cartpole as cp
 
-from .common import DEFAULT_OUT, SCALES, check_scale
+from .common import DEFAULT_OUT, SCALES, check_scale, running_average
 
 MAIN_ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl")    # creation and training order (Sec. 5.3)
 BLACK_BOX = ("bb_mlp", "bb_lstm")
-LABELS = {"yr": "Youla-γREN", "lr": "Youla-γREN (linear)", "nf": "Youla-γREN (no filter)",
-          "fr": "Residual-γREN", "fl": "Residual-LSTM", "bb_mlp": "black-box MLP",
+LABELS = {"yr": "Youla-$\\gamma$REN", "lr": "Youla-$\\gamma$REN (linear)", "nf": "Youla-$\\gamma$REN (no filter)",
+          "fr": "Residual-$\\gamma$REN", "fl": "Residual-LSTM", "bb_mlp": "black-box MLP",
           "bb_lstm": "black-box LSTM"}
 
 # learning rate and drop fractions per architecture (Sec. 5.3; Sec. 7 for black-box)
@@ -56,10 +56,14 @@ BLACK_BOX_DROPS = (0.75, 0.875)
 SETTINGS = {
     "paper": dict(seeds=(0, 1, 2, 5, 6, 7), epochs=1600, batch=64, window=200, episode=800,
                   test_every=5, test_horizon=1600, save_every=25, progress_seconds=60.0,
-                  bb_learning_rates=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2)),
+                  bb_learning_rates=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2),
+                  long_episodes=12, sweep_episodes=8, sweep_per_range=50, sweep_batch=50,
+                  trajectory_episodes=8),
     "quick": dict(seeds=(0, 2), epochs=16, batch=16, window=200, episode=800,
                   test_every=4, test_horizon=1600, save_every=8, progress_seconds=10.0,
-                  bb_learning_rates=(1e-3, 1e-2)),
+                  bb_learning_rates=(1e-3, 1e-2),
+                  long_episodes=3, sweep_episodes=2, sweep_per_range=4, sweep_batch=8,
+                  trajectory_episodes=2),
 }
 BEST_SEED = 2          # the authors' "particular policies" (Sec. 5.5)
 TEST_SEED = 1
@@ -152,6 +156,127 @@ def trained(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
 def best_model(scale: str, state: train.TrainState) -> Any:
     """The seed-2 model of an ensemble (Sec. 5.5)."""
     return train.select_seed(state.theta, list(settings(scale)["seeds"]).index(BEST_SEED))
+
+
+# ---------------------------------------------------------------------------------
+# Evaluations shared by Figs 10-13 (Secs. 5.4, 6.2-6.4)
+# ---------------------------------------------------------------------------------
+
+SWEEP_CONTROLLERS = ("base", "lti_lqg_nominal", "yr", "lr", "nf", "fr", "fl", "tv_lqg",
+                     "lti_lqg_known")                     # the 9 of Sec. 6.2
+
+
+def best_controller(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
+                    progress=print) -> tuple[cl.Policy, Any]:
+    """(policy, prepared seed-2 model) of a trained run (training it first if needed)."""
+    policy, state = trained(scale, key, out_dir, progress)
+    return policy, models.prepare(best_model(scale, state))[0]
+
+
+def test_curves(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+    """{key: test costs (n_tests, seeds)} and the shared test epochs (Sec. 5.4)."""
+    out = {}
+    for key in keys:
+        _, state = trained(scale, key, out_dir, progress)
+        out[key] = np.array(state.test_cost)
+        out["test_epochs"] = np.array(state.test_epochs)
+    return out
+
+
+def rollout_costs(policy: cl.Policy, model: Any, data: cp.TestSet) -> np.ndarray:
+    """Stage costs g (T, B) of a prepared learned controller on ``data`` (true masses)."""
+    task = cp.task(data.m_p)
+    state0 = cl.initial_state(task, policy, model, data.x0)
+    return cl.simulate(task, policy, model, state0, data.W, data.V, prepared=True).g
+
+
+def reference_costs(kind: str, data: cp.TestSet) -> np.ndarray:
+    """Stage costs g (T, B) of a reference controller of Sec. 4.5 on ``data``."""
+    return cp.reference_rollout(kind, data.m_p, data.x0, data.W, data.V, keep="cost").g
+
+
+def test_references(scale: str) -> dict:
+    """J_base and J_opt (TV-LQG, known mass) on the training-time test set (Sec. 5.4)."""
+    s = settings(scale)
+    data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"])
+    return {"J_base": reference_costs("base", data).mean(),
+            "J_opt": reference_costs("tv_lqg", data).mean()}
+
+
+def long_rollouts(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+    """Running time-averages of the batch-mean cost over ``long_episodes`` episodes
+    (Figs 10b, 12b): seed-2 models of ``keys``, then "base" and "tv_lqg" (Sec. 6.2)."""
+    s = settings(scale)
+    data = cp.test_set(TEST_SEED, s["batch"], s["long_episodes"] * s["episode"])
+    out = {}
+    for key in keys:
+        out[key] = running_average(rollout_costs(*best_controller(scale, key, out_dir, progress),
+                                                 data).mean(axis=-1))
+    for kind in ("base", "tv_lqg"):
+        out[kind] = running_average(reference_costs(kind, data).mean(axis=-1))
+    return out
+
+
+def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = DEFAULT_OUT,
+               progress=print, chunk: int = 400) -> dict:
+    """Time-averaged batch-mean cost per mass of the Fig 10c sweep (Sec. 6.2).
+
+    All 3n masses go into one batch (``sweep_batch`` columns per mass, the same ICs and
+    noise for each mass and controller); time runs in chunks of ``chunk`` steps so that
+    the tiled noise of only one chunk is in memory.
+
+    Returns {"m_p": (M,), controller: (M,)}.
+    """
+    s = settings(scale)
+    masses = cp.sweep_masses(s["sweep_per_range"])
+    nb, horizon = s["sweep_batch"], s["sweep_episodes"] * s["episode"]
+    base = cp.sweep_set(nb, horizon, TEST_SEED)
+    m_cols = np.repeat(masses, nb)                                  # column = mass * nb + sample
+    x0 = np.tile(base.x0, (1, masses.size))
+
+    def noise(t0: int, t_end: int):
+        t1 = min(t_end, t0 + chunk)
+        return (np.tile(base.W[t0:t1], (1, 1, masses.size)),
+                np.tile(base.V[t0:t1], (1, 1, masses.size)))
+
+    out = {"m_p": masses}
+    for name in controllers:
+        t_start = time.perf_counter()
+        if name in cp.REFERENCES:
+            total, state, t0 = np.zeros(m_cols.size), None, 0
+            design = cp.reference_design(name, m_cols, gain_horizon=horizon)   # gains once
+            while t0 < horizon:
+                W, V = noise(t0, horizon)
+                r = cp.reference_rollout(name, m_cols, x0 if state is None else None, W, V,
+                                         keep="cost", state0=state, t0=t0,
+                                         gain_horizon=horizon, design=design)
+                total += r.g.sum(axis=0)
+                state, t0 = r.state_T, t0 + len(W)
+        else:
+            policy, model = best_controller(scale, name, out_dir, progress)
+            task = cp.task(m_cols)
+            state0 = cl.initial_state(task, policy, model, x0)
+            total, _ = cl.cost_sums(task, policy, model, state0, noise, horizon, prepared=True)
+        out[name] = total.reshape(masses.size, nb).mean(axis=1) / horizon
+        if progress is not None:
+            progress(f"[cartpole sweep] {name}: {masses.size} masses x {nb} samples x "
+                     f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
+    return out
+
+
+def trajectories(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+    """Fig 11 rollouts (Sec. 6.3): x_c and u (T, 3) for the seed-2 models and the base."""
+    s = settings(scale)
+    data = cp.trajectory_set(cp.FIG11_MASSES, s["trajectory_episodes"] * s["episode"], TEST_SEED)
+    out = {"m_p": data.m_p}
+    zero = models.zero_map(cp.ny, cp.nu)
+    runs = [(key, best_controller(scale, key, out_dir, progress)) for key in keys]
+    for key, (policy, model) in runs + [("base", (cl.Policy("youla"), zero))]:
+        task = cp.task(data.m_p)
+        state0 = cl.initial_state(task, policy, model, data.x0)
+        traj = cl.simulate(task, policy, model, state0, data.W, data.V, prepared=True)
+        out[f"xc_{key}"], out[f"u_{key}"] = traj.x[:-1, 0, :], traj.u[:, 0, :]
+    return out
 
 
 def _train_one(args: tuple[str, str, str]) -> tuple[str, float]:

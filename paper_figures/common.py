@@ -1,7 +1,8 @@
 """What every figure script shares: scales, the results cache, train/plot separation,
 and the plot helpers (seed bands, moving and running averages).
 
-A figure module defines ``compute(scale) -> dict`` (simulate / train, no plotting) and
+A figure module defines ``compute(scale) -> dict`` (simulate / train, no plotting; or
+``compute(scale, out_dir)`` when it keeps resumable runs in the output folder) and
 ``plot(results, out_dir) -> list[Path]`` (no computing), then
 ``run = figure_runner(NAME, compute, plot)``. :func:`figure_runner` caches the results
 as ``<out_dir>/<NAME>_<scale>.npz`` so that ``--plot-only`` redraws without training.
@@ -9,6 +10,7 @@ as ``<out_dir>/<NAME>_<scale>.npz`` so that ``--plot-only`` redraws without trai
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 from pathlib import Path
 from typing import Callable
@@ -60,7 +62,10 @@ def figure_runner(name: str, compute: Callable[[str], dict],
         if plot_only:
             results = load_results(cache)
         else:
-            results = compute(scale)
+            if len(inspect.signature(compute).parameters) >= 2:
+                results = compute(scale, out_dir)     # e.g. to find or resume saved runs
+            else:
+                results = compute(scale)
             written.append(save_results(cache, results))
         return written + plot(results, out_dir)
 

@@ -123,11 +123,12 @@ def new_figure(width_units: float, height_units: float, **subplots_kw):
     return plt.subplots(figsize=figsize(width_units, height_units), **subplots_kw)
 
 
-def save_figure(fig, out_dir: Path | str, name: str) -> list[Path]:
+def save_figure(fig, out_dir: Path | str, name: str, description: str | None = None) -> list[Path]:
     """Write ``<out_dir>/<name>.pdf`` and ``<out_dir>/<name>.png`` and close ``fig``.
 
     The PDF is the vector figure for the paper; the PNG (PNG_DPI dots per inch)
-    is a small preview for reviews and CI artefacts.
+    is a small preview for reviews and CI artefacts. ``description``, if given, is
+    stored in both files' metadata (PDF Subject, PNG Description).
 
     Returns
     -------
@@ -137,7 +138,8 @@ def save_figure(fig, out_dir: Path | str, name: str) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / f"{name}.pdf", out_dir / f"{name}.png"]
-    fig.savefig(paths[0])
-    fig.savefig(paths[1], dpi=PNG_DPI)
+    fig.savefig(paths[0], metadata={"Subject": description} if description else None)
+    fig.savefig(paths[1], dpi=PNG_DPI,
+                metadata={"Description": description} if description else None)
     plt.close(fig)
     return paths

@@ -16,8 +16,9 @@ Table 2 prints the paper's values and, beside them, the Lipschitz bounds
 gamma = 0.95 / ||.||_inf of the authors' code (their H-infinity norms are
 hard-coded, ``youla_ref.systems.cartpole.GAMMA_*``; spec 4.4) and the values
 *computed* by youla_ref. The computed column is filled by
-``youla_ref.loopshaping.table2_gammas()`` when that module exists; until then it
-says "not computed yet". Hard-coded numbers are never shown as computed ones.
+``youla_ref.loopshaping.table2_gammas()`` (and ``table2_nus()``: the nu of each
+policy's filter) when that module exists; without it the column says "not computed
+yet". Hard-coded numbers are never shown as computed ones.
 
 There is no training and no randomness, so ``--scale`` changes nothing. The cells
 are still cached (as string arrays, ``tables.npz``) so that ``--plot-only``
@@ -250,31 +251,78 @@ def format_gamma(gamma: float) -> str:
     return f"{float(gamma):.6g}"
 
 
-def computed_gammas() -> dict[str, float] | None:
-    """``youla_ref.loopshaping.table2_gammas()``, or None while that module is absent.
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
 
-    The future module returns ``{policy: gamma}``, keyed by architecture code
-    (``"yr"``, ``"lr"``, ``"nf"``, ``"fr"``) or by the policy name as printed in
-    Markdown (``"Youla-γREN (no filter)"``). Only a missing ``loopshaping`` is
-    tolerated: an import error *inside* it is a bug and is raised.
-    """
+
+def format_nu(nu: float | None) -> Cell:
+    """nu as the paper prints it: 5e-4 -> "5 × 10⁻⁴", 1e-2 -> "10⁻²"; None -> "–"."""
+    if nu is None:
+        return DASH
+    mantissa, exponent = f"{float(nu):.6e}".split("e")
+    m, e = f"{float(mantissa):g}", int(exponent)
+    md = f"10{str(e).translate(_SUPERSCRIPT)}"
+    tex = f"10^{{{e}}}"
+    if m != "1":
+        md, tex = f"{m} × {md}", rf"{m}\times {tex}"
+    return Cell(md, f"${tex}$")
+
+
+def _loopshaping():
+    """The ``youla_ref.loopshaping`` module, or None while it is absent. Only a missing
+    ``loopshaping`` is tolerated: an import error *inside* it is a bug and is raised."""
     try:
-        loopshaping = importlib.import_module("youla_ref.loopshaping")
+        return importlib.import_module("youla_ref.loopshaping")
     except ModuleNotFoundError as error:
         if error.name != "youla_ref.loopshaping":
             raise
         return None
+
+
+def computed_gammas() -> dict[str, float] | None:
+    """``youla_ref.loopshaping.table2_gammas()``, or None while that module is absent.
+
+    The module returns ``{policy: gamma}``, keyed by architecture code
+    (``"yr"``, ``"lr"``, ``"nf"``, ``"fr"``) or by the policy name as printed in
+    Markdown (``"Youla-γREN (no filter)"``).
+    """
+    loopshaping = _loopshaping()
+    if loopshaping is None:
+        return None
     return {str(k): float(v) for k, v in loopshaping.table2_gammas().items()}
 
 
-def _computed_cell(policy: Table2Policy, gammas: dict[str, float] | None) -> Cell:
+def computed_nus() -> dict[str, float | None] | None:
+    """``youla_ref.loopshaping.table2_nus()`` (``{policy: nu or None}``, keyed like
+    :func:`computed_gammas`), or None while the module or the function is absent."""
+    loopshaping = _loopshaping()
+    if loopshaping is None or not hasattr(loopshaping, "table2_nus"):
+        return None
+    return {str(k): None if v is None else float(v)
+            for k, v in loopshaping.table2_nus().items()}
+
+
+def _lookup(values: dict | None, policy: Table2Policy, missing=None):
+    if values is None:
+        return missing
+    return values.get(policy.code, values.get(policy.name.md, missing))
+
+
+def _computed_cell(policy: Table2Policy, gammas: dict[str, float] | None,
+                   nus: dict[str, float | None] | None = None) -> Cell:
     if policy.gamma_authors is None:          # no cart-pole analysis for this policy
         return DASH
-    gamma = None if gammas is None else gammas.get(policy.code, gammas.get(policy.name.md))
-    return text(NOT_COMPUTED) if gamma is None else text(format_gamma(gamma))
+    gamma = _lookup(gammas, policy)
+    if gamma is None:
+        return text(NOT_COMPUTED)
+    nu = _lookup(nus, policy, missing=NOT_COMPUTED)
+    if nu == NOT_COMPUTED:                    # gamma only (no nu for this policy)
+        return text(format_gamma(gamma))
+    nu_cell, g = format_nu(nu), format_gamma(gamma)
+    return Cell(f"ν = {nu_cell.md}, γ = {g}", rf"$\nu$ = {nu_cell.tex}, $\gamma$ = {g}")
 
 
-def table2(gammas: dict[str, float] | None = None) -> Table:
+def table2(gammas: dict[str, float] | None = None,
+           nus: dict[str, float | None] | None = None) -> Table:
     """Table 2 (``tab:bounds-and-gains``), spec 9.2, with the comparison columns.
 
     Parameters
@@ -282,18 +330,26 @@ def table2(gammas: dict[str, float] | None = None) -> Table:
     gammas
         Computed Lipschitz bounds ``{policy: gamma}`` (see :func:`computed_gammas`);
         None while youla_ref does not compute them.
+    nus
+        Computed filter parameters ``{policy: nu or None}`` (see
+        :func:`computed_nus`); when given, the computed column shows "ν = ..., γ = ..."
+        next to the paper's printed ν and γ.
     """
+    computed_header = (Cell("γ, computed by youla_ref", r"$\gamma$, computed by youla\_ref")
+                       if nus is None else
+                       Cell("ν and γ, computed by youla_ref",
+                            r"$\nu$ and $\gamma$, computed by youla\_ref"))
     header = (
         Cell("Policy architecture", r"\textbf{Policy Architecture}"),
         Cell("Param. ν in W₂", r"Param. $\nu$ in $\mathcal{W}_2$"),
         Cell("Lip. bound γ of Q", r"Lip. bound $\gamma$ of $\mathcal{Q}$"),
         Cell("γ, authors' code (spec §4.4)", r"$\gamma$, authors' code (spec \S4.4)"),
-        Cell("γ, computed by youla_ref", r"$\gamma$, computed by youla\_ref"),
+        computed_header,
     )
     rows = tuple(
         (p.name, p.nu_paper, p.gamma_paper,
          DASH if p.gamma_authors is None else text(format_gamma(p.gamma_authors)),
-         _computed_cell(p, gammas))
+         _computed_cell(p, gammas, nus))
         for p in TABLE2_POLICIES)
     notes = [Cell(
         "Columns 2 and 3 as printed in the paper. Column 4: γ = 0.95 / ‖·‖∞ with the "
@@ -309,9 +365,19 @@ def table2(gammas: dict[str, float] | None = None) -> Table:
             "yet, so nothing is computed.",
             r"Column 5: \texttt{youla\_ref.loopshaping} (the cart-pole "
             r"$\mathcal{H}_\infty$ analysis) does not exist yet, so nothing is computed."))
-    else:
+    elif nus is None:
         notes.append(Cell("Column 5: youla_ref.loopshaping.table2_gammas().",
                           r"Column 5: \texttt{youla\_ref.loopshaping.table2\_gammas()}."))
+    else:
+        notes.append(Cell(
+            "Column 5, computed by youla_ref.loopshaping: ν = 1/D of the hard-coded "
+            "discrete W₂ (table2_nus()) and γ = 0.95 / ‖·‖∞ with the H∞ norm recomputed "
+            "from the base-controlled loop, worse of m_p = 0.14 and 0.35 (table2_gammas()).",
+            r"Column 5, computed by \texttt{youla\_ref.loopshaping}: $\nu = 1/D$ of the "
+            r"hard-coded discrete $\mathcal{W}_2$ (\texttt{table2\_nus()}) and "
+            r"$\gamma = 0.95 / \|\cdot\|_\infty$ with the $\mathcal{H}_\infty$ norm "
+            r"recomputed from the base-controlled loop, worse of $m_p = 0.14$ and $0.35$ "
+            r"(\texttt{table2\_gammas()})."))
     return Table(2, "tab:bounds-and-gains", text("Policy hyperparameters."), "l|c|c|c|c",
                  header, rows, notes=tuple(notes), placement="!b")
 
@@ -335,9 +401,10 @@ def table3() -> Table:
     return Table(3, "tab:policy", caption, "l|ccc", header, rows, placement="!b")
 
 
-def tables(gammas: dict[str, float] | None = None) -> tuple[Table, Table, Table]:
-    """The three tables, Table 2 with the given computed gammas."""
-    return table1(), table2(gammas), table3()
+def tables(gammas: dict[str, float] | None = None,
+           nus: dict[str, float | None] | None = None) -> tuple[Table, Table, Table]:
+    """The three tables, Table 2 with the given computed gammas (and nus)."""
+    return table1(), table2(gammas, nus), table3()
 
 
 # ---------------------------------------------------------------------------------
@@ -471,11 +538,12 @@ def compute(scale: str) -> dict:
 
     ``scale`` is accepted for the runner's interface and changes nothing.
     """
-    gammas = computed_gammas()
+    gammas, nus = computed_gammas(), computed_nus()
     results: dict = {}
-    for table in tables(gammas):
+    for table in tables(gammas, nus):
         results.update(table_to_arrays(table))
-    results["config"] = {"scale": scale, "gammas_computed": gammas is not None}
+    results["config"] = {"scale": scale, "gammas_computed": gammas is not None,
+                         "nus_computed": nus is not None}
     return results
 
 

@@ -50,7 +50,7 @@ from .blocks import T
 
 __all__ = ["Task", "Policy", "LoopState", "initial_state", "step", "step_vjp",
            "rollout", "rollout_vjp", "loss_and_grad", "simulate", "Trajectory",
-           "ARCHITECTURES"]
+           "cost_sums", "ARCHITECTURES"]
 
 ARCHITECTURES = ("youla", "residual", "blackbox")
 
@@ -381,3 +381,40 @@ def simulate(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.nd
         state, sig, _ = step(task, policy, m, state, W[t], V[t])
         X[t + 1], Xhat[t + 1], U[t], Y[t], G[t] = state.x, state.xhat, sig.u, sig.y, sig.g
     return Trajectory(X, Xhat, U, Y, G, state)
+
+
+def cost_sums(task: Task, policy: Policy, theta: Any, state0: LoopState,
+              noise: Callable[[int, int], tuple[np.ndarray, np.ndarray]], horizon: int,
+              prepared: bool = False) -> tuple[np.ndarray, LoopState]:
+    """Forward rollout that keeps only each column's summed stage cost.
+
+    For long, wide rollouts (the cart-pole mass sweep: 7500 columns x 6400 steps), where
+    a :class:`Trajectory` or even the noise of the whole horizon would not fit in
+    memory: ``noise(t0, horizon)`` returns ``(W, V)`` for the next chunk of steps
+    t0, t0 + 1, ..., of a length n >= 1 it chooses, shapes (n, *lead, nw, B) and
+    (n, *lead, ny, B) (steps past ``horizon`` are ignored). It is called until the
+    chunks cover 0..horizon-1. Each step is :func:`step`, as in :func:`simulate`.
+
+    Returns
+    -------
+    g_sum : ndarray, shape (*lead, B)
+        sum_t g_t per column (divide by ``horizon`` for the time average).
+    state_T : LoopState
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    m = theta if prepared else models.prepare(theta)[0]
+    g_sum = np.zeros(state0.x.shape[:-2] + state0.x.shape[-1:])
+    state, t0 = state0, 0
+    while t0 < horizon:
+        W, V = noise(t0, horizon)
+        n = min(len(W), horizon - t0)
+        if n < 1 or len(V) < n:
+            raise ValueError(f"noise({t0}, {horizon}) must return at least one step of W "
+                             f"and V, got {len(W)} and {len(V)}")
+        _check_noise(task, state, W[:n], V[:n])
+        for t in range(n):
+            state, sig, _ = step(task, policy, m, state, W[t], V[t])
+            g_sum += sig.g
+        t0 += n
+    return g_sum, state

@@ -233,7 +233,7 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
         if progress is not None and (now - t_last >= config.progress_seconds or k == last_epoch):
             t_last = now
             done = k - start_epoch
-            eta = (now - t_start) / done * (last_epoch - k)
+            eta = (now - t_start) / done * (config.epochs - k)     # to the end of the run
             tested = f"  last test {np.mean(state.test_cost[-1]):.4g}" if state.test_cost else ""
             progress(f"{label}epoch {k}/{config.epochs}  train loss {np.mean(loss):.4g}"
                      f"{tested}  elapsed {_format_seconds(now - t_start)}  "

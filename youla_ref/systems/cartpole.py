@@ -3,7 +3,9 @@
 Implements spec Sec. 4.1 (plant, one pole mass per batch column), 4.2 (the LTI base
 LQG designed at the nominal mass), 4.3 (the hard-coded discrete W2 filters, and the
 continuous W2 they were discretised from), 4.4 (the base-controlled loop G_Delta and
-the gain bounds), 5.3 (training draws) and 5.4 (the training-time test set). The
+the gain bounds), 4.5 (the reference controllers: base, LTI LQG at the nominal or
+the known mass, and the authors' time-varying LQG), 5.3 (training draws) and 5.4
+(the training-time test set). The
 closed-loop step (spec 5.2) composes the blocks built here::
 
     y = C x + v ;  ytilde = y - C xhat ;  (s+, r) = W2(s, ytilde or y)
@@ -43,7 +45,8 @@ from numpy.typing import ArrayLike
 
 from youla_ref.blocks import (BaseController, LinearObserver, LinearPlant, LinearSS,
                               QuadraticCost, from_statespace)
-from youla_ref.lqg import LQGDesign, lqg_design
+from youla_ref.lqg import (LQGDesign, LQGTrajectory, lqg_design, lqr_gain, predictor_gain,
+                           simulate_lqg, tv_lqg_gains)
 
 __all__ = [
     "DT", "M_C", "L_POLE", "GRAVITY", "M_P_NOMINAL", "M_P_MIN", "M_P_MAX", "N_MASSES",
@@ -57,6 +60,9 @@ __all__ = [
     "A_matrix", "masses", "base_lqg", "plant", "observer", "base_controller", "cost",
     "w2_youla", "w2_residual", "w2_continuous", "w2_continuous_zoh", "base_loop",
     "sample_episode_x0", "x0_deterministic", "sample_window_noise", "test_set",
+    "REFERENCES", "REFERENCE_LABELS", "SIGMA0_TV_LQG", "nominal_true_noise_gain",
+    "ReferenceDesign", "reference_design", "reference_rollout",
+    "sweep_masses", "sweep_set", "trajectory_set", "FIG11_MASSES",
 ]
 
 # ---------------------------------------------------------------------------------
@@ -443,6 +449,278 @@ def test_set(seed: int = 1, batch: int = N_MASSES, horizon: int = 1600) -> TestS
 
 
 test_set.__test__ = False  # not a pytest test function, despite the name
+
+
+def sweep_masses(n: int = 50) -> np.ndarray:
+    """The 3n masses of the Fig 10c sweep (spec 6.2): n evenly spaced in [0.14, 0.161],
+    n in [0.161, 0.329], n in [0.329, 0.35] (0.161 and 0.329 appear twice).
+
+    0.161 and 0.329 are 0.245 -+ 0.8 (0.245 - 0.14), 0.245 being the range midpoint.
+
+    Returns
+    -------
+    ndarray, shape (3 n,)
+    """
+    mid = 0.5 * (M_P_MIN + M_P_MAX)
+    lo, hi = mid + 0.8 * (M_P_MIN - mid), mid + 0.8 * (M_P_MAX - mid)
+    return np.concatenate([np.linspace(M_P_MIN, lo, n), np.linspace(lo, hi, n),
+                           np.linspace(hi, M_P_MAX, n)])
+
+
+def sweep_set(batch: int = 50, horizon: int = 6400, seed: int = 1) -> TestSet:
+    """ICs and noise of the mass sweep (spec 6.2), shared by every mass and controller.
+
+    x0 (4, batch) from a fresh generator(seed), uniform scaled to +-x0_max; W and V
+    each from a fresh generator(seed), time-major. ``m_p`` is left empty: the sweep
+    gives every column of a block the same mass (tile the arrays over the masses).
+    """
+    data = test_set(seed, batch, horizon)
+    return data._replace(m_p=np.empty(0))
+
+
+def trajectory_set(m_p: ArrayLike, horizon: int = 6400, seed: int = 1) -> TestSet:
+    """The Fig 11 rollouts (spec 6.3): one column per mass, x0 = x0_max in every column,
+    W (horizon, 4, B) and V (horizon, 1, B) each from a fresh generator(seed)."""
+    m_p = np.atleast_1d(np.asarray(m_p, dtype=np.float64))
+    B = m_p.size
+    W = np.sqrt(SIGMA_W) * np.random.default_rng(seed).standard_normal((horizon, nw, B))
+    V = np.sqrt(SIGMA_V) * np.random.default_rng(seed).standard_normal((horizon, ny, B))
+    return TestSet(m_p=m_p, x0=x0_deterministic(B), W=W, V=V)
+
+
+FIG11_MASSES = (0.145, 0.2, 0.345)
+
+
+# ---------------------------------------------------------------------------------
+# Reference controllers (spec 4.5, 6.2, 11 #19)
+# ---------------------------------------------------------------------------------
+
+REFERENCES = ("base", "tv_lqg", "lti_lqg_known", "lti_lqg_nominal")
+REFERENCE_LABELS = {
+    "base": "Base",
+    "tv_lqg": "LQG (known $m_p$)",
+    "lti_lqg_known": "LTI LQG (known $m_p$)",
+    "lti_lqg_nominal": "LTI LQG (nominal $m_p$)",
+}
+# Prior covariance of the authors' time-varying Kalman pass: diag(x0_max^2), not the
+# diag(x0_max^2 / 3) of U[-x0_max, x0_max] (spec 4.5, 11 #19).
+SIGMA0_TV_LQG = np.diag(X0_MAX ** 2)
+
+
+def _true_noise() -> tuple[np.ndarray, np.ndarray]:
+    """The true per-step covariances (Sigma_w (4, 4), Sigma_v (1, 1)) (spec 4.1)."""
+    return SIGMA_W * np.eye(nx), np.array([[SIGMA_V]])
+
+
+def nominal_true_noise_gain() -> np.ndarray:
+    """L_nom: the predictor gain at A_nom with the *true* noise covariances (spec 4.5).
+
+    Sigma_w = 2e-5 I4, Sigma_v = 5e-3 (not the de-tuned design covariances of the
+    base controller). Gives L_nom = [0.13048, 0.33123, -0.24798, -0.26777]^T. With
+    the base K and the observer on A_nom, the loop is stable only for m_p in about
+    (0.1793, 0.2348).
+
+    Returns
+    -------
+    L_nom : ndarray, shape (4, 1)
+    """
+    Sigma_w, Sigma_v = _true_noise()
+    return predictor_gain(A_NOM, C, Sigma_w, Sigma_v)
+
+
+class ReferenceDesign(NamedTuple):
+    """The gains of one reference controller, one design per distinct mass (spec 4.5).
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`REFERENCES`.
+    m_p : ndarray, shape (M,)
+        The distinct (sorted) pole masses the designs are for.
+    K : ndarray, shape (1, 4), (M, 1, 4) or (M, gain_horizon, 1, 4)
+    L : ndarray, shape (4, 1), (M, 4, 1) or (M, gain_horizon, 4, 1)
+    A_obs : ndarray, shape (4, 4) or (M, 4, 4)
+        The observer's model.
+    gain_horizon : int or None
+        Design horizon of time-varying gains ("tv_lqg"), None for the LTI kinds.
+    """
+
+    kind: str
+    m_p: np.ndarray
+    K: np.ndarray
+    L: np.ndarray
+    A_obs: np.ndarray
+    gain_horizon: int | None
+
+
+def reference_design(kind: str, m_p: ArrayLike, gain_horizon: int | None = None
+                     ) -> ReferenceDesign:
+    """Gains of a reference controller for the distinct masses in m_p (spec 4.5).
+
+    See :func:`reference_rollout` for what each kind is. Compute it once and pass it
+    as ``design=`` to every chunk of a long chunked rollout: the "tv_lqg" gains of
+    150 masses over 6400 steps take 1-3 s, the rollout chunks a few ms per step.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`REFERENCES`.
+    m_p : float or array_like, shape (Bt,)
+        Pole masses (repeats are designed once).
+    gain_horizon : int
+        Required for "tv_lqg" (the full horizon of the run); ignored otherwise.
+
+    Returns
+    -------
+    ReferenceDesign
+    """
+    if kind not in REFERENCES:
+        raise ValueError(f"kind must be one of {REFERENCES}, got {kind!r}")
+    m_unique = np.unique(np.asarray(m_p, dtype=np.float64).reshape(-1))
+    A_models = A_matrix(m_unique)                                   # (M, 4, 4)
+    Sigma_w, Sigma_v = _true_noise()
+    if kind in ("base", "lti_lqg_nominal"):
+        K, L_base = base_lqg()
+        L = L_base if kind == "base" else nominal_true_noise_gain()
+        return ReferenceDesign(kind, m_unique, K, L, A_NOM, None)
+    if kind == "lti_lqg_known":
+        K = np.stack([lqr_gain(A, B, Q_COST, R_COST) for A in A_models])          # (M, 1, 4)
+        L = np.stack([predictor_gain(A, C, Sigma_w, Sigma_v) for A in A_models])  # (M, 4, 1)
+        return ReferenceDesign(kind, m_unique, K, L, A_models, None)
+    if gain_horizon is None or int(gain_horizon) != gain_horizon or gain_horizon < 1:
+        raise ValueError(f"kind 'tv_lqg' needs gain_horizon, an integer >= 1 (the full "
+                         f"horizon of the run), got {gain_horizon!r}")
+    K, L = tv_lqg_gains(A_models, B, C, Q_COST, R_COST, Sigma_w, Sigma_v, SIGMA0_TV_LQG,
+                        int(gain_horizon))           # (M, T_gain, 1, 4), (M, T_gain, 4, 1)
+    return ReferenceDesign(kind, m_unique, K, L, A_models, int(gain_horizon))
+
+
+def reference_rollout(kind: str, m_p: ArrayLike, x0: ArrayLike | None, W: np.ndarray,
+                      V: np.ndarray, *, textbook: bool = False, keep: str = "all",
+                      state0: tuple[np.ndarray, np.ndarray] | None = None, t0: int = 0,
+                      gain_horizon: int | None = None,
+                      design: ReferenceDesign | None = None) -> LQGTrajectory:
+    """Roll out one reference controller of spec 4.5 on the true per-column plants.
+
+    Every kind runs on x+ = A(m_p) x + B u + w, y = C x + v, with u = -K xhat and
+    xhat_0 = 0 (:func:`youla_ref.lqg.simulate_lqg`):
+
+    =================== ======================== ============================ ========
+    kind                K                        L                            observer
+    =================== ======================== ============================ ========
+    "base"              base K (spec 4.2)        base (robust) L (spec 4.2)   A_nom
+    "lti_lqg_nominal"   base K                   L_nom (true noise, A_nom)    A_nom
+    "lti_lqg_known"     dlqr(A(m_p), B, Q, R)    predictor gain at A(m_p),    A(m_p)
+                                                 true noise
+    "tv_lqg"            K_t of tv_lqg_gains      L_t of tv_lqg_gains (true    A(m_p)
+                        at A(m_p)                noise, Sigma_0 =
+                                                 diag(x0_max^2))
+    =================== ======================== ============================ ========
+
+    "tv_lqg" is the paper's "optimal time-varying implementation", **as coded**
+    (L_t without the factor A, control from the prior estimate); ``textbook=True``
+    gives the textbook form (spec 4.5, 11 #19). "base" equals the closed-loop engine
+    with a zero-output Youla policy (spec 0.9), to rounding.
+
+    Gains are computed once per *distinct* mass (``np.unique``), so a sweep batch of
+    150 masses x 50 columns designs 150 controllers, and the time-varying gains are
+    indexed per column step by step (no (Bt, T, ...) copies).
+
+    Chunked rollouts (long sweeps, spec 6.2): split the horizon into chunks and pass,
+    for every chunk after the first, ``x0=None``, ``state0=previous.state_T``, ``t0``
+    = the number of steps already run and, for "tv_lqg", the same ``gain_horizon``
+    (the full horizon) in every chunk. The chunks then reproduce one full rollout
+    exactly. With ``keep="cost"`` a chunk holds only its own noise and g. For the LTI
+    kinds t0 and gain_horizon change nothing. Pass ``design=reference_design(kind,
+    m_p, gain_horizon)`` to every chunk so that the gains are computed once (the
+    "tv_lqg" gains of 150 masses x 6400 steps take 1-3 s; otherwise they are
+    recomputed in every chunk).
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`REFERENCES`; plot labels in :data:`REFERENCE_LABELS`.
+    m_p : float or array_like, shape (Bt,)
+        True pole mass of each column (a scalar is used for every column); may repeat.
+    x0 : array_like, shape (4, Bt), or None
+        Initial plant state. None exactly when ``state0`` is given.
+    W : ndarray, shape (T, 4, Bt)
+        Process noise, added to all four states.
+    V : ndarray, shape (T, 1, Bt)
+        Measurement noise.
+    textbook : bool
+        Only for "tv_lqg": the filtered-estimate form.
+    keep : {"all", "cost"}
+        "cost" returns only g (and state_T): x, xhat and u are None.
+    state0 : tuple (x (4, Bt), xhat (4, Bt)), optional
+        Continue from this plant and observer state (``state_T`` of the previous chunk).
+    t0 : int
+        Steps already run before this chunk: this chunk's step t uses K_{t0 + t}.
+    gain_horizon : int, optional
+        Design horizon of the "tv_lqg" gains; default t0 + T (or design.gain_horizon).
+        Must be >= t0 + T.
+    design : ReferenceDesign, optional
+        Precomputed gains from :func:`reference_design` for this kind and these
+        masses (checked).
+
+    Returns
+    -------
+    LQGTrajectory
+        x, xhat (T + 1, 4, Bt), u (T, 1, Bt), g (T, Bt) (the time-averaged batch-mean
+        cost of spec 0.5 is ``g.mean()``), state_T = (x_T, xhat_T).
+    """
+    if kind not in REFERENCES:
+        raise ValueError(f"kind must be one of {REFERENCES}, got {kind!r}")
+    if textbook and kind != "tv_lqg":
+        raise ValueError(f"textbook=True applies only to kind 'tv_lqg', got {kind!r}")
+    if not isinstance(W, np.ndarray) or W.ndim != 3 or W.shape[1] != nw:
+        raise ValueError(f"W must be an ndarray of shape (T, {nw}, Bt), got "
+                         f"{getattr(W, 'shape', type(W).__name__)}")
+    horizon, batch = W.shape[0], W.shape[2]
+    if (x0 is None) == (state0 is None):
+        raise ValueError("pass exactly one of x0 (4, Bt) (a fresh start, xhat_0 = 0) and "
+                         "state0 = (x, xhat) (continuing a chunk)")
+    if state0 is not None:
+        if not isinstance(state0, tuple) or len(state0) != 2:
+            raise ValueError("state0 must be a tuple (x (4, Bt), xhat (4, Bt))")
+        x0, xhat0 = state0
+    else:
+        xhat0 = None
+    x0 = np.asarray(x0, dtype=np.float64)
+    if x0.shape != (nx, batch):
+        raise ValueError(f"x0 must have shape ({nx}, {batch}) to match W, got {x0.shape}")
+    m_p = np.asarray(m_p, dtype=np.float64)
+    if m_p.ndim == 0:
+        m_p = np.full(batch, float(m_p))
+    if m_p.shape != (batch,):
+        raise ValueError(f"m_p must be a scalar or have shape ({batch},) to match W, got "
+                         f"{m_p.shape}")
+    if int(t0) != t0 or t0 < 0:
+        raise ValueError(f"t0 must be an integer >= 0, got {t0!r}")
+    t0 = int(t0)
+    if gain_horizon is None and design is None and kind == "tv_lqg":
+        gain_horizon = t0 + horizon
+    if gain_horizon is not None and (int(gain_horizon) != gain_horizon
+                                     or gain_horizon < t0 + horizon):
+        raise ValueError(f"gain_horizon must be an integer >= t0 + T = {t0 + horizon}, "
+                         f"got {gain_horizon!r}")
+
+    # One design per distinct mass; column b uses model column_model[b].
+    m_unique, column_model = np.unique(m_p, return_inverse=True)
+    column_model = column_model.reshape(-1)
+    if design is None:
+        design = reference_design(kind, m_unique, gain_horizon)
+    elif (not isinstance(design, ReferenceDesign) or design.kind != kind
+          or not np.array_equal(design.m_p, m_unique)):
+        raise ValueError(f"design must be reference_design({kind!r}, m_p, ...) for the "
+                         f"{m_unique.size} distinct masses of m_p")
+    elif design.gain_horizon is not None and gain_horizon is not None \
+            and design.gain_horizon != gain_horizon:
+        raise ValueError(f"gain_horizon = {gain_horizon} differs from the design's "
+                         f"{design.gain_horizon}")
+    return simulate_lqg(A_matrix(m_unique), B, C, design.K, design.L, design.A_obs, x0, W,
+                        V, Q_COST, R_COST, textbook=textbook, keep=keep,
+                        column_model=column_model, xhat0=xhat0, t0=t0)
 
 
 # ---------------------------------------------------------------------------------

@@ -1,0 +1,89 @@
+"""Fig. 11: cart-pole trajectories under three pole masses (experiments.md Sec. 6.3).
+
+Cart position x_c (top) and control u (bottom) of the seed-2 Youla-γREN (left) and
+Residual-LSTM (right) for m_p = 0.145, 0.2 and 0.345 kg, from x0 = x0_max over 8
+training horizons. The y-limits come from the base controller's (unplotted) rollout.
+
+    python -m paper_figures fig11 --scale quick|paper [--plot-only]
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import cartpole_runs as runs
+from .common import figure_main, figure_runner
+from .fig10_cartpole import horizon_axis
+from .style import apply_style, figsize, save_figure, units
+
+NAME = "fig11_trajectories"
+COLUMNS = (("yr", "Youla-$\\gamma$REN"), ("fl", "Residual-LSTM"))
+MASS_STYLE = ((("black"), 1.0), ("red", 0.9), ("grey", 0.8))   # (colour, alpha) per mass
+
+
+def compute(scale: str, out_dir: Path) -> dict:
+    t0 = time.perf_counter()
+    out = runs.trajectories(scale, [key for key, _ in COLUMNS], out_dir)
+    s = runs.settings(scale)
+    return {**out, "wall_seconds": np.array(time.perf_counter() - t0),
+            "config": dict(scale=scale, trajectory_episodes=s["trajectory_episodes"],
+                           episode=s["episode"])}
+
+
+def plot(results: dict, out_dir: Path) -> list[Path]:
+    apply_style(font_size_units=19)
+    import matplotlib.pyplot as plt
+
+    cfg = results["config"]
+    fig = plt.figure(figsize=figsize(550, 370))
+    grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.36])
+    xc_lim = 0.75 * np.abs(results["xc_base"]).max()
+    u_lim = 0.4 * np.abs(results["u_base"]).max()
+    n_h = cfg["trajectory_episodes"]
+    handles = []
+    for j, (key, title) in enumerate(COLUMNS):
+        ax_x = fig.add_subplot(grid[0, j])
+        ax_u = fig.add_subplot(grid[1, j], sharex=ax_x)
+        x = horizon_axis(results[f"xc_{key}"].shape[0], n_h)
+        for b, (m, (colour, alpha)) in enumerate(zip(results["m_p"], MASS_STYLE)):
+            kw = dict(color=colour, alpha=alpha, linewidth=units(1.2))
+            line, = ax_x.plot(x, results[f"xc_{key}"][:, b], label=f"$m_p = {m:g}$ kg", **kw)
+            ax_u.plot(x, results[f"u_{key}"][:, b], **kw)
+            if j == 0:
+                handles.append(line)
+        ax_x.set_title(title, fontweight="normal", fontsize="medium")
+        ax_x.set_ylim(-xc_lim, xc_lim)
+        ax_u.set_ylim(-u_lim, u_lim)
+        ax_x.set_xlim(0, n_h)
+        ax_x.tick_params(labelbottom=False)
+        for ax in (ax_x, ax_u):
+            ax.xaxis.set_major_locator(plt.MaxNLocator(5))
+            ax.yaxis.set_major_locator(plt.MaxNLocator(3))
+            if j == 1:
+                ax.tick_params(labelleft=False)
+        if j == 0:
+            ax_x.set_ylabel("$x_c$ (m)")
+            ax_u.set_ylabel("$u$ (N)")
+    foot = fig.add_subplot(grid[2, :])
+    foot.axis("off")
+    foot.text(0.5, 1.0, "Test horizon/Train horizon", ha="center", va="top",
+              transform=foot.transAxes)
+    legend = foot.legend(handles=handles, loc="lower center", ncol=3, frameon=False,
+                         handlelength=1.2, columnspacing=0.8, handletextpad=0.4,
+                         fontsize="small")
+    for line in legend.get_lines():
+        line.set_linewidth(units(3))
+    return save_figure(fig, out_dir, NAME)
+
+
+run = figure_runner(NAME, compute, plot)
+
+
+def main(argv: list[str] | None = None) -> None:
+    figure_main(run, __doc__.splitlines()[0], argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Fig. 12: cart-pole ablation (experiments.md Sec. 6.4, Table 3).
+
+Left: test cost during training (min-max band over seeds and mean) of Youla-γREN and
+its three ablations: linear (nv = 0), no filter, and Residual-γREN. Right: running
+time-averaged test cost of the seed-2 models over 12 training horizons. Base and the
+time-varying LQG with known mass are dashed in both.
+
+    python -m paper_figures fig12 --scale quick|paper [--plot-only]
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import cartpole_runs as runs
+from .common import band, figure_main, figure_runner
+from .fig10_cartpole import LQG_LABEL, epochs_axis, horizon_axis, reference_lines
+from .style import WONG, apply_style, figsize, save_figure, units
+
+NAME = "fig12_ablation"
+KEYS = ("yr", "lr", "nf", "fr")
+COLOURS = {"yr": WONG[2], "lr": WONG[6], "nf": WONG[5], "fr": "grey"}
+
+
+def compute(scale: str, out_dir: Path) -> dict:
+    t0 = time.perf_counter()
+    s = runs.settings(scale)
+    curves = runs.test_curves(scale, KEYS, out_dir)
+    refs = runs.test_references(scale)
+    long = runs.long_rollouts(scale, KEYS, out_dir)
+    return {"test_epochs": curves["test_epochs"], **{f"test_{k}": curves[k] for k in KEYS},
+            "J_base": refs["J_base"], "J_opt": refs["J_opt"],
+            **{f"long_{k}": v for k, v in long.items()},
+            "wall_seconds": np.array(time.perf_counter() - t0),
+            "config": dict(scale=scale, **{k: v for k, v in s.items()})}
+
+
+def plot(results: dict, out_dir: Path) -> list[Path]:
+    apply_style(font_size_units=19)
+    import matplotlib.pyplot as plt
+
+    cfg = results["config"]
+    J_base, J_opt = float(results["J_base"]), float(results["J_opt"])
+    fig = plt.figure(figsize=figsize(550, 370))
+    grid = fig.add_gridspec(2, 2, height_ratios=[1, 0.42])
+    ax_l, ax_r = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])
+    ylim = (-2.0, 1.2 * J_base)
+    x = epochs_axis(results["test_epochs"])
+    for key in KEYS:
+        band(ax_l, x, results[f"test_{key}"], COLOURS[key], label=runs.LABELS[key],
+             linewidth=units(2))
+    reference_lines(ax_l, J_base, J_opt)
+    ax_l.set_xlim(0, cfg["epochs"])
+    ax_l.set_ylim(*ylim)
+    ax_l.xaxis.set_major_locator(plt.MaxNLocator(4))
+    ax_l.set_xlabel("Training epochs")
+    ax_l.set_ylabel("Time-averaged test cost")
+    n_h = cfg["long_episodes"]
+    for key in KEYS:
+        y = results[f"long_{key}"]
+        ax_r.plot(horizon_axis(len(y), n_h), y, color=COLOURS[key], linewidth=units(2))
+    for key, colour in (("base", WONG[4]), ("tv_lqg", WONG[1])):
+        y = results[f"long_{key}"]
+        ax_r.plot(horizon_axis(len(y), n_h), y, color=colour, linestyle="--", linewidth=units(2))
+    ax_r.set_xlim(0, n_h)
+    ax_r.set_ylim(*ylim)
+    ax_r.tick_params(labelleft=False)
+    ax_r.set_xlabel("Test horizon/Train horizon")
+    foot = fig.add_subplot(grid[1, :])
+    foot.axis("off")
+    handles, labels = ax_l.get_legend_handles_labels()
+    foot.legend(handles, labels, loc="center", ncol=2, frameon=False)
+    assert LQG_LABEL in labels
+    return save_figure(fig, out_dir, NAME)
+
+
+run = figure_runner(NAME, compute, plot)
+
+
+def main(argv: list[str] | None = None) -> None:
+    figure_main(run, __doc__.splitlines()[0], argv)
+
+
+if __name__ == "__main__":
+    main()

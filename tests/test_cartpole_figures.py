@@ -1,0 +1,117 @@
+"""Cart-pole runs and Figs 10-13 (issue 5) end to end at a tiny scale: the shared runs
+(parallel = sequential, resumed = uninterrupted), the chunked mass sweep, and every
+figure trained, saved and re-plotted from its cache."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from paper_figures import (cartpole_runs, common, fig10_cartpole, fig11_trajectories,
+                           fig12_ablation, fig13_blackbox)
+from youla_ref import closed_loop as cl
+from youla_ref import train, tree
+from youla_ref.systems import cartpole as cp
+
+TINY = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
+            test_horizon=40, save_every=2, progress_seconds=1e9, bb_learning_rates=(1e-3,),
+            long_episodes=2, sweep_episodes=1, sweep_per_range=2, sweep_batch=2,
+            trajectory_episodes=1)
+
+
+@pytest.fixture
+def tiny(monkeypatch):
+    monkeypatch.setitem(cartpole_runs.SETTINGS, "quick", TINY)
+    return "quick"
+
+
+def _silent(_line):
+    pass
+
+
+def test_architectures_train_as_if_sequential_with_one_continuing_generator(tiny, tmp_path):
+    """Sec. 5.3: yr, lr, nf, fr, fl are created from one generator per seed, then trained
+    in that order continuing it. The runs here start from advanced generators; lr must
+    equal lr trained right after yr with the generator yr left behind."""
+    _, yr = cartpole_runs.trained(tiny, "yr", tmp_path, _silent)
+    _, lr = cartpole_runs.trained(tiny, "lr", tmp_path, _silent)
+    policy, theta0, _ = cartpole_runs.initial(tiny, "lr")
+    sequential = train.train(cartpole_runs.task(tiny), policy, theta0,
+                             train.generators(yr.rng_states), cartpole_runs.config(tiny, "lr"),
+                             cartpole_runs.test_set(tiny), progress=None)
+    np.testing.assert_array_equal(tree.flatten(lr.theta), tree.flatten(sequential.theta))
+    np.testing.assert_array_equal(np.array(lr.test_cost), np.array(sequential.test_cost))
+
+
+def test_parallel_workers_give_the_same_runs_and_finished_runs_are_not_redone(tiny, tmp_path):
+    keys = ["yr", "fl"]
+    cartpole_runs.train_all(tiny, keys, tmp_path / "one", workers=1)
+    cartpole_runs.train_all(tiny, keys, tmp_path / "two", workers=2)
+    for key in keys:
+        a = np.load(cartpole_runs.run_path(tiny, key, tmp_path / "one"))
+        b = np.load(cartpole_runs.run_path(tiny, key, tmp_path / "two"))
+        np.testing.assert_array_equal(a["theta"], b["theta"])
+        np.testing.assert_array_equal(a["test_cost"], b["test_cost"])
+    path = cartpole_runs.run_path(tiny, "yr", tmp_path / "one")
+    stamp = path.stat().st_mtime_ns
+    cartpole_runs.trained(tiny, "yr", tmp_path / "one", _silent)
+    assert path.stat().st_mtime_ns == stamp
+
+
+def test_bad_run_names_are_rejected():
+    with pytest.raises(ValueError, match="unknown cart-pole run"):
+        cartpole_runs.parse_key("bb_rnn_lr0.1")
+    with pytest.raises(ValueError, match="unknown cart-pole run"):
+        cartpole_runs.train_all("quick", ["yr", "zz"])
+
+
+def test_mass_sweep_chunks_do_not_change_the_costs(tiny, tmp_path):
+    """The chunked sweep (tiled noise per chunk) equals one unchunked rollout per mass."""
+    small = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent, chunk=7)
+    big = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent, chunk=10_000)
+    for name in ("base", "tv_lqg", "yr"):
+        np.testing.assert_allclose(small[name], big[name], rtol=1e-12)
+    # one mass on its own, through the plain (unbatched) rollout
+    s = cartpole_runs.settings(tiny)
+    horizon = s["sweep_episodes"] * s["episode"]
+    data = cp.sweep_set(s["sweep_batch"], horizon)
+    m0 = small["m_p"][0]
+    one = data._replace(m_p=np.full(s["sweep_batch"], m0))
+    policy, model = cartpole_runs.best_controller(tiny, "yr", tmp_path, _silent)
+    np.testing.assert_allclose(cartpole_runs.rollout_costs(policy, model, one).mean(),
+                               small["yr"][0], rtol=1e-12)
+    np.testing.assert_allclose(cartpole_runs.reference_costs("base", one).mean(),
+                               small["base"][0], rtol=1e-12)
+
+
+def test_cost_sums_rejects_empty_noise_chunks():
+    task = cp.task(cp.masses(2))
+    policy = cl.Policy("youla")
+    from youla_ref import models
+    zero = models.zero_map(1, 1)
+    state0 = cl.initial_state(task, policy, zero, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="at least one step"):
+        cl.cost_sums(task, policy, zero, state0, lambda t0, t1: (np.zeros((0, 4, 2)),
+                                                                 np.zeros((0, 1, 2))), 5,
+                     prepared=True)
+
+
+def test_best_run_counts_non_finite_tests_as_infinite():
+    curves = np.array([[5.0, 1.0], [4.0, np.inf], [3.0, 1.0]])
+    assert fig13_blackbox.best_run(curves, last=2) == (0, 3.5)
+
+
+@pytest.mark.parametrize("module", [fig10_cartpole, fig11_trajectories, fig12_ablation,
+                                    fig13_blackbox])
+def test_cartpole_figure_trains_saves_and_replots(module, tiny, tmp_path):
+    written = module.run(tiny, tmp_path)
+    assert [p.suffix for p in written] == [".npz", ".pdf", ".png"]
+    res = common.load_results(written[0])
+    for key, value in res.items():
+        if key.startswith(("J_", "test_yr", "long_", "xc_")):
+            assert np.all(np.isfinite(value)), key
+    replot = module.run(tiny, tmp_path, plot_only=True)
+    assert [p.suffix for p in replot] == [".pdf", ".png"]
+    if module is fig13_blackbox:
+        from PIL import Image   # matplotlib's own dependency
+        assert "reconstruction" in Image.open(replot[1]).info["Description"]
+        assert "reconstruction" in res["config"]["notice"]
