@@ -29,6 +29,11 @@ FIGURES: dict[str, str] = {
     "fig6": "paper_figures.fig06_sets",
     "fig7": "paper_figures.fig07_nonlinear",
     "fig8": "paper_figures.fig08_doyle",
+    "fig9": "paper_figures.fig09_bode",
+    "fig10": "paper_figures.fig10_cartpole",
+    "fig11": "paper_figures.fig11_trajectories",
+    "fig12": "paper_figures.fig12_ablation",
+    "fig13": "paper_figures.fig13_blackbox",
     "tables": "paper_figures.tables",
 }
 

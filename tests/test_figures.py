@@ -1,11 +1,12 @@
-"""Figure plumbing: the shared averages, the results cache, and Figs 7/8 end to end at
-a tiny scale (train, save, re-plot from the cache)."""
+"""Figure plumbing: the shared averages, the results cache, Figs 7/8 end to end at
+a tiny scale (train, save, re-plot from the cache), and Fig 9's curves."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from paper_figures import common, fig07_nonlinear, fig08_doyle
+from paper_figures import __main__ as registry
+from paper_figures import common, fig07_nonlinear, fig08_doyle, fig09_bode
 
 
 def test_moving_average_is_trailing_with_a_growing_start():
@@ -49,3 +50,58 @@ def test_figure_trains_saves_and_replots(module, tiny, tmp_path, monkeypatch):
             assert np.all(np.isfinite(value)), key
     replot = module.run("quick", tmp_path, plot_only=True)
     assert [p.suffix for p in replot] == [".pdf", ".png"]
+
+
+def test_fig9_bode_writes_files_and_shows_the_spec_features(tmp_path):
+    """Fig 9 (experiments.md Sec. 6.1) at quick scale: files written, re-plotted from
+    the cache, and the curves' derivable features. The spec prints levels to the dB
+    (or 0.1 dB for the inverse filters and 14.5 dB), so levels are checked to half a
+    unit of the printed digit; frequencies printed to 3 decimals to 1e-3 Hz (the
+    log grid steps 0.21 %), "near 0.35 Hz" to 0.01 Hz."""
+    written = fig09_bode.run("quick", tmp_path)
+    assert [p.suffix for p in written] == [".npz", ".pdf", ".png"]
+    assert all(p.stat().st_size > 0 for p in written)
+    res = common.load_results(written[0])
+    f, Gd, G, inv = res["freqs_hz"], res["Gd_db"], res["G_db"], res["inverse_db"]
+    # masses, grey levels, frequency range (spec 6.1)
+    np.testing.assert_allclose(res["masses"], np.linspace(0.14, 0.36, 20), rtol=1e-15)
+    np.testing.assert_allclose(res["grey"], 0.75 - np.arange(20) * 0.65 / 19, rtol=1e-15)
+    assert res["grey"][0] == pytest.approx(0.75) and res["grey"][-1] == pytest.approx(0.1)
+    assert f[0] == pytest.approx(5e-3, rel=1e-12) and f[-1] == 25.0 and np.all(np.diff(f) > 0)
+    assert res["config"]["x_range_hz"] == [5e-3, 100.0] and res["config"]["nyquist_hz"] == 25.0
+    assert Gd.shape == G.shape == (20, f.size) and inv.shape == (2, f.size)
+    assert np.all(np.isfinite(Gd)) and np.all(np.isfinite(G)) and np.all(np.isfinite(inv))
+
+    def peak(curve):
+        i = int(np.argmax(curve))
+        return curve[i], f[i]
+
+    # (a) G_d: heaviest mass -25 dB near 0.35 Hz, lightest -47 dB near 0.063 Hz
+    level, where = peak(Gd[-1])
+    assert abs(level + 25) < 0.5 and abs(where - 0.35) < 0.01
+    level, where = peak(Gd[0])
+    assert abs(level + 47) < 0.5 and abs(where - 0.063) < 1e-3
+    # masses near nominal lie lowest (G_d = 0 at exactly 0.2, not on this grid)
+    nearest = int(np.argmin(np.abs(res["masses"] - 0.2)))
+    assert int(np.argmin(Gd.max(axis=1))) == nearest
+    assert np.all((Gd[:, -1] > -190) & (Gd[:, -1] < -150))        # roll-off at Nyquist
+    # (b) G: flat ~0 dB, resonance +21 dB (dark) / +14.5 dB (light), -80 dB at Nyquist
+    assert np.all(np.abs(G[:, 0]) < 0.5)
+    level, where = peak(G[-1])
+    assert abs(level - 21) < 0.5 and abs(where - 0.35) < 0.01
+    level, where = peak(G[0])
+    assert abs(level - 14.5) < 0.05 and abs(where - 0.063) < 1e-3
+    assert np.all(np.abs(G[:, -1] + 80) < 0.5)
+    # the scaled inverse filters: -8.3 / +37.7 dB flat, -105...-110 / -62 dB at Nyquist
+    assert abs(inv[0, 0] + 8.3) < 0.05 and -110 <= inv[0, -1] <= -105
+    assert abs(inv[1, 0] - 37.7) < 0.05 and abs(inv[1, -1] + 62) < 0.5
+    assert "1/100" in res["config"]["caption"] and "1/10 " in res["config"]["caption"]
+    assert "1/100" in fig09_bode._inverse_label("a") and "1/10$" in fig09_bode._inverse_label("b")
+    replot = fig09_bode.run("quick", tmp_path, plot_only=True)
+    assert [p.suffix for p in replot] == [".pdf", ".png"]
+
+
+def test_fig9_is_registered_in_paper_order():
+    names = list(registry.FIGURES)
+    assert registry.FIGURES["fig9"] == "paper_figures.fig09_bode"
+    assert names.index("fig8") + 1 == names.index("fig9") < names.index("tables")

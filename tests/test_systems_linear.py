@@ -2,7 +2,7 @@
 
 Reference numbers are the spec's printed setup data. Gains are compared to their
 printed digits (rtol 5e-5 covers half a unit in the 5th significant digit); derived
-quantities (stationary costs, spectral radii, H-infinity norms) are recomputed here
+quantities (stationary costs, spectral radii, filter responses) are recomputed here
 from the system matrices with SciPy / NumPy, independently of the code under test.
 """
 from __future__ import annotations
@@ -13,7 +13,6 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize_scalar
 
 from youla_ref.blocks import LinearSS, from_statespace
 from youla_ref.lqg import lqr_gain, predictor_gain
@@ -60,23 +59,6 @@ def impulse_by_stepping(f: LinearSS, k):
         s, r, _ = f.step(s, e)
         out.append(r[0, 0])
     return np.array(out)
-
-
-def hinf_peak(A, B, C, D, extra=None, dt=cp.DT):
-    """(peak |G W|, peak frequency) over 0 < f <= Nyquist: dense log grid, then a
-    bounded 1-D refinement around the best grid point. ``extra`` is an optional
-    callable f_hz -> |W| multiplying the magnitude (the filter)."""
-    def mag(f_hz):
-        f_hz = np.atleast_1d(f_hz)
-        m = np.abs(transfer(A, B, C, D, np.exp(1j * 2 * np.pi * f_hz * dt)))
-        return m * (extra(f_hz) if extra is not None else 1.0)
-    grid = np.logspace(-5, np.log10(0.5 / dt), 20001)
-    vals = mag(grid)
-    i = int(np.argmax(vals))
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    res = minimize_scalar(lambda f: -mag(f)[0], bounds=(lo, hi), method="bounded",
-                          options={"xatol": 1e-12})
-    return max(-res.fun, vals[i]), res.x
 
 
 # ---------------------------------------------------------------------------------
@@ -455,43 +437,10 @@ def test_w2_magnitude_table():
 
 
 # ---------------------------------------------------------------------------------
-# Gain bounds (spec 4.4)
+# Gain bounds (spec 4.4): G_d = 0 at the nominal mass, the four H-infinity norms and
+# gamma = 0.95 / norm are tested with the library that computes them,
+# youla_ref.loopshaping, in tests/test_loopshaping.py.
 # ---------------------------------------------------------------------------------
-
-def test_gd_is_zero_at_nominal_mass():
-    """Spec 4.4: at m_p = 0.2, G_d (utilde -> ytilde) is identically zero: its first
-    50 Markov parameters are below 1e-12."""
-    sys = cp.base_loop(0.2)
-    A, B, C2 = sys.A, sys.B, sys.C[1:2]
-    h = markov(A, B, C2, np.zeros((1, 1)), 50)
-    assert np.max(np.abs(h)) < 1e-12
-
-
-def test_hinf_norms_and_gammas():
-    """Spec 4.4: a dense-grid recomputation with the hard-coded filters reproduces the
-    authors' hard-coded H-infinity norms to 1e-4 relative, worst at the stated mass,
-    peaking at the stated frequency (to 1e-3 Hz); gamma = 0.95/norm to the printed
-    digits (Table 2)."""
-    def peak(m, row, filt):
-        sys = cp.base_loop(m)
-        extra = None if filt is None else (lambda f_hz: filter_mag(filt, f_hz))
-        return hinf_peak(sys.A, sys.B, sys.C[row:row + 1], sys.D[row:row + 1], extra)
-
-    cases = [  # (output row, filter, hard-coded norm, worst mass, peak frequency)
-        (0, cp.w2_residual(), cp.HINF_Y_FILT, 0.35, 0.345),
-        (1, cp.w2_youla(), cp.HINF_DY_FILT, 0.35, 0.344),
-        (0, None, cp.HINF_Y_NOFILT, 0.14, 0.063),
-        (1, None, cp.HINF_DY_NOFILT, 0.35, 0.344),
-    ]
-    for row, filt, norm, worst, f_peak in cases:
-        (n14, f14), (n35, f35) = peak(0.14, row, filt), peak(0.35, row, filt)
-        value, f_at = (n35, f35) if worst == 0.35 else (n14, f14)
-        assert value == max(n14, n35)
-        assert abs(value / norm - 1) < 1e-4
-        assert abs(f_at - f_peak) < 1e-3
-    assert cp.GAMMA_YOULA == pytest.approx(1.68886, rel=1e-5)
-    assert cp.GAMMA_YOULA_NOFILT == pytest.approx(115.584, rel=1e-5)
-    assert cp.GAMMA_RESIDUAL == pytest.approx(0.146474, rel=1e-5)
 
 
 # ---------------------------------------------------------------------------------

@@ -258,6 +258,45 @@ def test_table2_shows_values_from_a_loopshaping_module(monkeypatch, tmp_path):
     assert common.load_results(run_paths[0])["config"]["gammas_computed"] is True
 
 
+def test_table2_shows_the_computed_nu_and_gamma_of_youla_ref(tmp_path):
+    """With the real youla_ref.loopshaping the computed column shows "ν = ..., γ = ...":
+    ν (1/D of the hard-coded filter) as the paper prints it, and γ within 1e-4 relative
+    of the authors' values (the H-infinity recomputation agrees to 4 digits, spec 4.4;
+    a relative error of the norm is the same in γ = 0.95 / norm)."""
+    gammas, nus = tables.computed_gammas(), tables.computed_nus()
+    assert gammas is not None and nus == {"yr": 5e-4, "lr": 5e-4, "nf": None, "fr": 1e-2}
+    t = tables.table2(gammas, nus)
+    assert t.header[4].md == "ν and γ, computed by youla_ref"
+    computed = table2_columns(t)[4]
+    for cell, nu_paper, gamma_authors in zip(computed[:4], TABLE2_NU, TABLE2_GAMMA_AUTHORS):
+        nu_part, gamma_part = cell.split(", γ = ")
+        assert nu_part == f"ν = {nu_paper}"
+        assert abs(float(gamma_part) / float(gamma_authors) - 1) < 1e-4
+    assert computed[4] == "–"
+    assert [t.rows[0][4].tex, t.rows[3][4].tex] == [
+        r"$\nu$ = $5\times 10^{-4}$, $\gamma$ = " + tables.format_gamma(gammas["yr"]),
+        r"$\nu$ = $10^{-2}$, $\gamma$ = " + tables.format_gamma(gammas["fr"])]
+    # end to end: the files show the computed numbers, nothing "not computed"
+    run_paths = tables.run("quick", tmp_path)
+    markdown = (tmp_path / "table2.md").read_text(encoding="utf-8")
+    assert (f"| Youla-γREN | 5 × 10⁻⁴ | 1.7 | 1.68886 | ν = 5 × 10⁻⁴, "
+            f"γ = {tables.format_gamma(gammas['yr'])} |") in markdown
+    assert "| Residual-γREN | 10⁻² | 0.15 | 0.146474 | ν = 10⁻², γ = 0.14647" in markdown
+    assert "| Youla-γREN (no filter) | – | 120 | 115.584 | ν = –, γ = 115.58" in markdown
+    assert "not computed yet" not in markdown and "does not exist yet" not in markdown
+    assert "table2_nus()" in markdown
+    assert_latex_structure(t, (tmp_path / "table2.tex").read_text(encoding="utf-8"))
+    config = common.load_results(run_paths[0])["config"]
+    assert config["gammas_computed"] is True and config["nus_computed"] is True
+
+
+def test_format_nu():
+    assert tables.format_nu(5e-4) == tables.Cell("5 × 10⁻⁴", r"$5\times 10^{-4}$")
+    assert tables.format_nu(1e-2) == tables.Cell("10⁻²", r"$10^{-2}$")
+    assert tables.format_nu(None) == tables.DASH
+    assert tables.format_nu(2.5e3).md == "2.5 × 10³"
+
+
 def test_an_import_error_inside_loopshaping_is_not_hidden(monkeypatch):
     def broken(name):
         raise ModuleNotFoundError("No module named 'some_dependency'", name="some_dependency")
