@@ -218,50 +218,64 @@ def long_rollouts(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=
 
 
 def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = DEFAULT_OUT,
-               progress=print, chunk: int = 400) -> dict:
+               progress=print, chunk: int = 400, block_columns: int = 1500) -> dict:
     """Time-averaged batch-mean cost per mass of the Fig 10c sweep (Sec. 6.2).
 
-    All 3n masses go into one batch (``sweep_batch`` columns per mass, the same ICs and
-    noise for each mass and controller); time runs in chunks of ``chunk`` steps so that
-    the tiled noise of only one chunk is in memory.
+    Every mass gets ``sweep_batch`` columns with the same ICs and noise (the same for
+    every controller). The masses enter only through each column's A(m_p), so they are
+    batched: blocks of about ``block_columns`` columns (whole masses) run as one
+    rollout each, and time runs in chunks of ``chunk`` steps so that only one chunk of
+    tiled noise is in memory. (One batch of all 7500 columns gives the same numbers but
+    is memory-bound: measured here 0.95 s per step against 24 ms per 1500-column block.)
 
     Returns {"m_p": (M,), controller: (M,)}.
     """
     s = settings(scale)
     masses = cp.sweep_masses(s["sweep_per_range"])
     nb, horizon = s["sweep_batch"], s["sweep_episodes"] * s["episode"]
-    base = cp.sweep_set(nb, horizon, TEST_SEED)
-    m_cols = np.repeat(masses, nb)                                  # column = mass * nb + sample
-    x0 = np.tile(base.x0, (1, masses.size))
-
-    def noise(t0: int, t_end: int):
-        t1 = min(t_end, t0 + chunk)
-        return (np.tile(base.W[t0:t1], (1, 1, masses.size)),
-                np.tile(base.V[t0:t1], (1, 1, masses.size)))
-
+    data = cp.sweep_set(nb, horizon, TEST_SEED)
+    per_block = max(1, block_columns // nb)
+    blocks = [masses[i:i + per_block] for i in range(0, masses.size, per_block)]
     out = {"m_p": masses}
     for name in controllers:
         t_start = time.perf_counter()
-        if name in cp.REFERENCES:
-            total, state, t0 = np.zeros(m_cols.size), None, 0
-            design = cp.reference_design(name, m_cols, gain_horizon=horizon)   # gains once
-            while t0 < horizon:
-                W, V = noise(t0, horizon)
-                r = cp.reference_rollout(name, m_cols, x0 if state is None else None, W, V,
-                                         keep="cost", state0=state, t0=t0,
-                                         gain_horizon=horizon, design=design)
-                total += r.g.sum(axis=0)
-                state, t0 = r.state_T, t0 + len(W)
-        else:
-            policy, model = best_controller(scale, name, out_dir, progress)
-            task = cp.task(m_cols)
-            state0 = cl.initial_state(task, policy, model, x0)
-            total, _ = cl.cost_sums(task, policy, model, state0, noise, horizon, prepared=True)
-        out[name] = total.reshape(masses.size, nb).mean(axis=1) / horizon
+        learned = None if name in cp.REFERENCES else best_controller(scale, name, out_dir, progress)
+        costs = [_sweep_block(name, learned, block, data, horizon, chunk) for block in blocks]
+        out[name] = np.concatenate(costs)
         if progress is not None:
             progress(f"[cartpole sweep] {name}: {masses.size} masses x {nb} samples x "
                      f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
     return out
+
+
+def _sweep_block(name: str, learned, block: np.ndarray, data: cp.TestSet, horizon: int,
+                 chunk: int) -> np.ndarray:
+    """Time-averaged batch-mean cost (len(block),) of one controller on a block of masses."""
+    nb = data.x0.shape[-1]
+    m_cols = np.repeat(block, nb)                                # column = mass * nb + sample
+    x0 = np.tile(data.x0, (1, block.size))
+
+    def noise(t0: int, t_end: int):
+        t1 = min(t_end, t0 + chunk)
+        return (np.tile(data.W[t0:t1], (1, 1, block.size)),
+                np.tile(data.V[t0:t1], (1, 1, block.size)))
+
+    if learned is None:                                          # a reference controller
+        total, state, t0 = np.zeros(m_cols.size), None, 0
+        design = cp.reference_design(name, m_cols, gain_horizon=horizon)   # gains once
+        while t0 < horizon:
+            W, V = noise(t0, horizon)
+            r = cp.reference_rollout(name, m_cols, x0 if state is None else None, W, V,
+                                     keep="cost", state0=state, t0=t0,
+                                     gain_horizon=horizon, design=design)
+            total += r.g.sum(axis=0)
+            state, t0 = r.state_T, t0 + len(W)
+    else:
+        policy, model = learned
+        task = cp.task(m_cols)
+        state0 = cl.initial_state(task, policy, model, x0)
+        total, _ = cl.cost_sums(task, policy, model, state0, noise, horizon, prepared=True)
+    return total.reshape(block.size, nb).mean(axis=1) / horizon
 
 
 def trajectories(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:

@@ -65,9 +65,13 @@ def test_bad_run_names_are_rejected():
 
 
 def test_mass_sweep_chunks_do_not_change_the_costs(tiny, tmp_path):
-    """The chunked sweep (tiled noise per chunk) equals one unchunked rollout per mass."""
-    small = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent, chunk=7)
-    big = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent, chunk=10_000)
+    """The blocked and chunked sweep (tiled noise per chunk) equals one batch of all
+    masses, and one plain rollout per mass."""
+    small = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent, chunk=7,
+                                     block_columns=4)          # 2 masses per block, 3 blocks
+    big = cartpole_runs.mass_sweep(tiny, ("base", "tv_lqg", "yr"), tmp_path, _silent,
+                                   chunk=10_000, block_columns=10_000)    # one block
+    assert small["m_p"].size == 6
     for name in ("base", "tv_lqg", "yr"):
         np.testing.assert_allclose(small[name], big[name], rtol=1e-12)
     # one mass on its own, through the plain (unbatched) rollout
