@@ -39,8 +39,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     cfg = results["config"]
     fig = plt.figure(figsize=figsize(550, 370))
     grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.36])
-    xc_lim = 0.75 * np.abs(results["xc_base"]).max()
-    u_lim = 0.4 * np.abs(results["u_base"]).max()
+    xc_lim = 0.75 * results["xc_base"].max()     # max over samples and times (Sec. 6.3)
+    u_lim = 0.4 * results["u_base"].max()
     n_h = cfg["trajectory_episodes"]
     handles = []
     for j, (key, title) in enumerate(COLUMNS):
