@@ -60,7 +60,7 @@ controllers (constant K and L).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import control
 import numpy as np
@@ -85,6 +85,16 @@ class LQGDesign(NamedTuple):
 
     K: np.ndarray
     L: np.ndarray
+
+
+def _input_output(B: Any, C: Any, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    """B (nx, nu) and C (ny, nx) as float64 matrices, checked against nx."""
+    B, C = _matrix(B), _matrix(C)
+    if B.shape[0] != nx:
+        raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
+    if C.shape[1] != nx:
+        raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
+    return B, C
 
 
 def _matrix(M: ArrayLike) -> np.ndarray:
@@ -220,14 +230,8 @@ def tv_lqg_gains(A: ArrayLike, B: ArrayLike, C: ArrayLike, Q: ArrayLike, R: Arra
     single = A.ndim == 2
     A = A[None] if single else A                                    # (M, nx, nx)
     n_models, nx = A.shape[0], A.shape[-1]
-    B = _matrix(B)
-    if B.shape[0] != nx:
-        raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
-    nu = B.shape[1]
-    C = _matrix(C)
-    if C.shape[1] != nx:
-        raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
-    ny = C.shape[0]
+    B, C = _input_output(B, C, nx)
+    nu, ny = B.shape[1], C.shape[0]
     Q = _checked("Q", Q, (nx, nx))
     R = _checked("R", R, (nu, nu))
     Sigma_w = _checked("Sigma_w", Sigma_w, (nx, nx))
@@ -394,14 +398,8 @@ def simulate_lqg(A_true: ArrayLike, B: ArrayLike, C: ArrayLike, K: ArrayLike, L:
     if x0.ndim != 2:
         raise ValueError(f"x0 must have shape (nx, Bt), got {x0.shape}")
     nx, batch = x0.shape
-    B = _matrix(B)
-    if B.shape[0] != nx:
-        raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
-    nu = B.shape[1]
-    C = _matrix(C)
-    if C.shape[1] != nx:
-        raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
-    ny = C.shape[0]
+    B, C = _input_output(B, C, nx)
+    nu, ny = B.shape[1], C.shape[0]
     Qc = _checked("Qc", Qc, (nx, nx))
     Rc = _checked("Rc", Rc, (nu, nu))
     for name, N, n in (("W", W, nx), ("V", V, ny)):
