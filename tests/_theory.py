@@ -11,12 +11,16 @@ class Worst:
     measured / bound seen (a ratio <= 1 passes; 1 - ratio is the margin)."""
 
     def __init__(self):
-        self.n, self.ratios = 0, {}
+        self.n, self.ratios, self.counts = 0, {}, {}
 
     def add(self, **ratios: float) -> None:
         self.n += 1
         for name, r in ratios.items():
             self.ratios[name] = max(self.ratios.get(name, -np.inf), float(r))
+
+    def tally(self, name: str) -> None:
+        """Count a kind of system (e.g. which variants a property saw)."""
+        self.counts[name] = self.counts.get(name, 0) + 1
 
 
 def _run(record_property, build, n_examples: int, label: str) -> Worst:
@@ -25,6 +29,9 @@ def _run(record_property, build, n_examples: int, label: str) -> Worst:
     record_property(f"{label}_systems", worst.n)
     for name, r in worst.ratios.items():
         record_property(f"{label}_{name}_worst_ratio", r)
+    for name, n in worst.counts.items():
+        record_property(f"{label}_{name}_systems", n)
     text = ", ".join(f"{name} {r:.3g}" for name, r in worst.ratios.items())
-    print(f"\n{label}: {worst.n} random systems, worst measured/bound: {text}")
+    kinds = "".join(f", {n} {name}" for name, n in worst.counts.items())
+    print(f"\n{label}: {worst.n} random systems{kinds}, worst measured/bound: {text}")
     return worst

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from youla_ref import closed_loop as cl
-from youla_ref import fused, models, tree
+from youla_ref import fused, models, ren, tree
 from youla_ref.systems import cartpole, doyle, nonlinear
 
 
@@ -76,3 +76,42 @@ def test_fused_is_refused_where_it_does_not_apply():
         cl.loss_and_grad(nonlinear.task(), cl.Policy("youla"), theta, s0, W, V, path="fused")
     with pytest.raises(ValueError, match="path must be"):
         cl.loss_and_grad(nonlinear.task(), cl.Policy("youla"), theta, s0, W, V, path="fast")
+
+
+def test_eta_takes_the_generic_path():
+    """A loop with the known input eta (task matrices, or eta into the REN) is not fused:
+    supports() says no, path="fused" is refused, and "auto" equals "generic" bit for bit,
+    with E given and without (eta = 0)."""
+    import dataclasses
+    rng = np.random.default_rng(4)
+    task = doyle.task()
+    nx, nu, nw, ny = task.plant.sizes
+    B_eta = rng.standard_normal((nx, 2))
+    eta_task = dataclasses.replace(task, eta_plant=B_eta, eta_observer=B_eta,
+                                   eta_base=rng.standard_normal((nu, 2)))
+    theta = tree.tree_map(lambda a: a + 0.3 * rng.standard_normal(a.shape), doyle.policy_model(rng))
+    theta_q = ren.ContractingREN.init(ny + 2, 3, 4, nu, rng=rng)      # Q(eta, ytilde)
+    x0 = doyle.sample_episode_x0(rng, 4)
+    W, V = doyle.sample_window_noise(rng, 4, 20)
+    E = rng.standard_normal((20, 2, 4))
+    assert fused.supports(task, cl.Policy("youla"), theta)                   # the control
+    for t, policy, th in [(eta_task, cl.Policy("youla"), theta),
+                          (task, cl.Policy("youla", eta_to_model=True), theta_q),
+                          (eta_task, cl.Policy("youla", eta_to_model=True), theta_q)]:
+        assert not fused.supports(t, policy, th)
+        s0 = cl.initial_state(t, policy, models.prepare(th)[0], x0)
+        with pytest.raises(ValueError, match="no known input eta"):
+            cl.loss_and_grad(t, policy, th, s0, W, V, path="fused", E=E)
+        for e in (E, None):
+            auto = cl.loss_and_grad(t, policy, th, s0, W, V, E=e)
+            generic = cl.loss_and_grad(t, policy, th, s0, W, V, path="generic", E=e)
+            np.testing.assert_array_equal(auto[0], generic[0])
+            for (n, a), (_, b) in zip(tree.leaves(auto[1]), tree.leaves(generic[1])):
+                np.testing.assert_array_equal(a, b, err_msg=n)
+            a = cl.simulate(t, policy, th, s0, W, V, E=e)
+            b = cl.simulate(t, policy, th, s0, W, V, path="generic", E=e)
+            np.testing.assert_array_equal(a.x, b.x)
+    # E on a loop that would be fused otherwise is refused by the fused path as well
+    s0 = cl.initial_state(task, cl.Policy("youla"), models.prepare(theta)[0], x0)
+    with pytest.raises(ValueError, match="nothing reads eta"):
+        cl.loss_and_grad(task, cl.Policy("youla"), theta, s0, W, V, E=E)

@@ -21,15 +21,19 @@ Module: C = this one, D = ``test_theory_dtube.py``, L = ``test_theory_lti.py``.
 mod test                                       paper result (LaTeX label)                   row
 === ========================================== ============================================ =====
 C   test_noise_vjp_central_differences         tool: the adjoint behind the gain attacks    --
+C   test_eta_vjp_central_differences           tool: the same with eta (its cotangent too)  --
 C   test_def1_ren_q_contracts_in_loop          Def 1 ``dfn:contraction`` (for the REN Q)    1
 C   test_thm2_state_feedback_contracts         Thm 2.1 ``thm:youla-state-feedback``         2
+C   test_thm2_contracts_under_common_eta       Thm 2.1 with a common known input eta        2
 C   test_thm2_thm5_sf_gain_does_not_grow       Thm 2.1; Thm 5 ``thm:youla-decoupled``       2
 C   test_thm3_finite_gain_does_not_grow        Thm 3.1 ``thm:youla-finite-gain``            3
 C   test_example1_limits                       Ex 1 ``ex:counter-example-1``                8
 C   test_example1_incremental_vs_finite_gain   Ex 1 against Thm 3.1 (contrast)              3, 8
 L   test_thm1_lti_closed_loop_contracts        Thm 1.1 ``thm:youla-lti``                    1
+L   test_thm1_lti_contracts_under_common_eta   Thm 1.1 with a common known input eta        1
 L   test_thm1_thm5_lti_gain_does_not_grow      Thm 1.1; Thm 5 ``thm:youla-decoupled``       1
-L   test_destabilising_q_gain_grows            contrast for the test above                  1
+L   test_eta_to_z_is_the_base_loop             Thm 1.1, Prop 1: the eta part of the bound   1
+L   test_destabilising_q_gain_grows            contrast for the gain test                   1
 L   test_prop1_innovations_do_not_depend_on_q  Prop 1 ``prop:innov-system`` (its 3 cases)   1, 2, 8
 L   test_prop1_contrast_coupled_innovations    Ex 1 ``ex:counter-example-1`` (contrast)     8
 D   test_lemma1_additive_disturbance           Lemma 1 ``lem:additive-d`` (proofs.tex)      --
@@ -42,6 +46,28 @@ D   test_cor1_no_uncertainty_contracts         Cor 1 ``cor:youla-cl``           
 
 Every property test also has a ``_slow`` twin (``-m slow``) that runs it on ten times
 as many random systems.
+
+The known input eta (main.tex eqn:system). Theorems 1, 2 and 5 are about the map
+(eta, d) -> z. The tests below exercise eta, on random plants whose eta (n_eta in
+{1, 2}) enters plant and observer (B_eta) and the base controller (K_eta); "Q(eta)"
+marks tests where, on part of the systems, the Youla parameter reads it too,
+Q = Q(eta, ytilde). Every other test keeps eta = 0 (d = (w, v) only), as the paper's
+experiments do.
+
+=== ========================================== ==================================================
+mod test                                       eta
+=== ========================================== ==================================================
+C   test_eta_vjp_central_differences           the pair differs in eta; Q(eta)
+C   test_thm2_contracts_under_common_eta       common nonzero eta for both trajectories; Q(eta)
+C   test_thm2_thm5_sf_gain_does_not_grow       the pair differs in eta, the attack moves it; Q(eta)
+L   test_thm1_lti_contracts_under_common_eta   common nonzero eta for both trajectories; Q(eta)
+L   test_thm1_thm5_lti_gain_does_not_grow      the pair differs in eta, the attack moves it; Q(eta)
+L   test_eta_to_z_is_the_base_loop             the pair differs in eta only (d common)
+=== ========================================== ==================================================
+
+The loop-level eta checks (E = 0 is bit for bit E = None and no eta matrices, the
+window-loss gradient and input cotangents with eta, shape errors, the fused path
+refusing eta) are in ``test_closed_loop.py`` and ``test_fused.py``.
 
 The converse results (Theorem 6, Corollaries 2-3) and Proposition 2 are tested in
 ``test_theory_converse.py``.
@@ -84,6 +110,12 @@ def _noise(task, rng, horizon: int, batch: int):
 
 SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),   # nx, nu, ny
                   st.integers(1, 4), st.integers(1, 6))                       # REN nx, nv
+ETA = st.tuples(st.integers(1, 2), st.booleans())        # n_eta, eta into Q
+
+
+def _eta(rng, horizon: int, n_eta: int, batch: int, scale: float = 2.0):
+    """A known input sequence (T, n_eta, B), or None for n_eta = 0."""
+    return scale * rng.standard_normal((horizon, n_eta, batch)) if n_eta else None
 
 
 # ---------------------------------------------------------------------------------
@@ -121,6 +153,42 @@ def test_noise_vjp_central_differences(sizes, seed, kind):
         a, b = getattr(state0_bar, f.name), getattr(lam, f.name)
         assert np.max(np.abs(a - b), initial=0.0) <= 1e-12 * max(1.0, np.max(np.abs(b),
                                                                             initial=0.0))
+
+
+@settings(max_examples=3, deadline=None)
+@given(sizes=SIZES, seed=SEEDS, eta=ETA, kind=st.sampled_from(["lti", "po", "sf"]))
+def test_eta_vjp_central_differences(sizes, seed, eta, kind):
+    """The gradient the eta attacks climb: dR/d(Wa, Va, Ea, Wb, Vb, Eb) of the ratio
+    R = ||dz||^2 / ||(deta, dd)||^2 (analysis._ratio_and_grad, built on
+    closed_loop.rollout_inputs_vjp) against a central difference along a random
+    direction (rel. error < 1e-6), on LTI, partially observed and state-feedback loops
+    with eta in plant, observer, base controller and, when drawn, in Q."""
+    nx, nu, ny, nq, nv = sizes
+    n_eta, eta_to_q = eta
+    rng = np.random.default_rng(seed)
+    if kind == "lti":
+        task = rs.lti_system(rng, nx, nu, ny, n_eta=n_eta).task
+    elif kind == "po":
+        task = rs.partially_observed_system(rng, nx, nu, ny, n_eta=n_eta).task
+    else:
+        task, ny = rs.state_feedback_system(rng, nx, nu, n_eta=n_eta).task, nx
+    policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
+    m = models.prepare(rs.random_ren(rng, "lipschitz", ny + n_eta * eta_to_q, nu, nq, nv,
+                                     gamma=2.0))[0]
+    P, horizon = 2, 8
+    s0 = _state(task, m, rng, P)
+    names = ("Wa", "Va", "Ea", "Wb", "Vb", "Eb")
+    d = {k: rng.standard_normal((horizon, n, P))
+         for k, n in zip(names, (nx, ny, n_eta, nx, ny, n_eta))}
+
+    def ratio(d):
+        return analysis._ratio_and_grad(task, policy, m, s0, [d[k] for k in names],
+                                        [True] * 6)
+
+    _, grads = ratio(d)
+    err, _, _ = gradcheck.directional_error(lambda d: float(np.sum(ratio(d)[0])),
+                                            dict(zip(names, grads)), d, rng, h=1e-6)
+    assert err < 1e-6, err
 
 
 # ---------------------------------------------------------------------------------
@@ -179,14 +247,21 @@ SF_SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 4),
                      st.integers(1, 6))                                       # nx, nu, nq, nv
 
 
-def _thm2_contraction(worst: Worst, horizon: int = 300):
-    @given(sizes=SF_SIZES, seed=SEEDS, kind=KINDS)
-    def prop(sizes, seed, kind):
+def _thm2_contraction(worst: Worst, horizon: int = 300, with_eta: bool = False):
+    # without eta the d-only property (eta = 0: the task has no eta matrices)
+    eta_draws = ETA if with_eta else st.just((0, False))
+
+    @given(sizes=SF_SIZES, seed=SEEDS, kind=KINDS, eta=eta_draws)
+    def prop(sizes, seed, kind, eta):
         nx, nu, nq, nv = sizes
+        n_eta, eta_to_q = eta
         rng = np.random.default_rng(seed)
-        sf = rs.state_feedback_system(rng, nx, nu)
-        p = rs.random_ren(rng, kind, nx, nu, nq, nv, gamma=2.0,
+        sf = rs.state_feedback_system(rng, nx, nu, n_eta=n_eta)
+        p = rs.random_ren(rng, kind, nx + (n_eta if eta_to_q else 0), nu, nq, nv, gamma=2.0,
                           alpha_bar=rng.uniform(0.5, 0.95))
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
+        # a common eta cancels from the differences (additive in plant and base loop, a
+        # common input of Q), so the certificate is the same as without it
         cert = sf.contraction_certificate(analysis.ren_bounds(p))
         m = models.prepare(p)[0]
         # xhat_0 = 0: the paper's convention f(x_{-1}, .) := 0, w_{-1} := x_0
@@ -194,7 +269,9 @@ def _thm2_contraction(worst: Worst, horizon: int = 300):
                                                                      xhat_zero=True)
         W, _ = _noise(sf.task, rng, horizon, 3)
         V = np.zeros((horizon, nx, 3))                       # perfect state measurement
-        rec_a, rec_b = analysis.record_pair(sf.task, POLICY, m, sa, sb, W, V, prepared=True)
+        E = _eta(rng, horizon, n_eta, 3)
+        rec_a, rec_b = analysis.record_pair(sf.task, policy, m, sa, sb, W, V, prepared=True,
+                                            E=E)
         dist = np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)
         t = np.arange(horizon)[:, None]
         floor = 1e-12 * max(1.0, np.max(np.abs(rec_a.chi)))
@@ -204,6 +281,8 @@ def _thm2_contraction(worst: Worst, horizon: int = 300):
         alpha_hat, _ = analysis.contraction_estimate(dist[1:])
         assert np.all(alpha_hat <= cert.rho), (alpha_hat, cert.rho)
         worst.add(envelope=ratio, rate=np.max(alpha_hat) / cert.rho)
+        if with_eta:
+            worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
 
 
@@ -218,43 +297,74 @@ def test_thm2_state_feedback_contracts_slow(record_property):
     _run(record_property, _thm2_contraction, SLOW, "thm2_contraction")
 
 
+def _thm2_contraction_eta(worst: Worst):
+    return _thm2_contraction(worst, with_eta=True)
+
+
+def test_thm2_contracts_under_common_eta(record_property):
+    """Thm 2.1 with a known input: eta (n_eta in {1, 2}, |eta_t| ~ 2) into plant,
+    predictor and base controller (u = -K y + K_eta eta + utilde), and Q = Q(eta, ytilde)
+    on half the systems. Two trajectories under the same (eta, w) meet the same
+    certified envelope and rate as without eta."""
+    w = _run(record_property, _thm2_contraction_eta, FAST, "thm2_contraction_eta")
+    assert set(w.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, w.counts
+
+
+@pytest.mark.slow
+def test_thm2_contracts_under_common_eta_slow(record_property):
+    _run(record_property, _thm2_contraction_eta, SLOW, "thm2_contraction_eta")
+
+
 def _attack(task, m, rng, horizon, state0, pairs=3, iterations=20, scale_b=0.5,
-            zero_v=False, zero_b=False, **kw):
-    """Best ratio found by analysis.gain_attack from random starting inputs."""
+            zero_v=False, zero_b=False, policy=POLICY, n_eta=0, **kw):
+    """Best ratio found by analysis.gain_attack from random starting inputs; with
+    ``n_eta`` the pairs differ in eta too and the attack moves it (drawn last, so
+    n_eta = 0 keeps the d-only draws)."""
     Wa, Va = _noise(task, rng, horizon, pairs)
     Wb, Vb = _noise(task, rng, horizon, pairs)
     Wb, Vb = (0 * Wb, 0 * Vb) if zero_b else (Wa + scale_b * Wb, Va + scale_b * Vb)
     if zero_v:
         Va, Vb = 0 * Va, 0 * Vb
-    res = analysis.gain_attack(task, POLICY, m, state0, Wa, Va, Wb, Vb,
+    Ea, Eb = _eta(rng, horizon, n_eta, pairs, 1.0), _eta(rng, horizon, n_eta, pairs, scale_b)
+    if n_eta:
+        Eb = 0 * Eb if zero_b else Ea + Eb
+    res = analysis.gain_attack(task, policy, m, state0, Wa, Va, Wb, Vb,
                                iterations=iterations, prepared=True, attack_v=not zero_v,
-                               fix_b=zero_b, **kw)
+                               fix_b=zero_b, Ea=Ea, Eb=Eb, **kw)
     return float(np.max(res.gain))
 
 
 def _thm2_gain(worst: Worst, horizon: int = 25):
-    @given(sizes=SF_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]))
-    def prop(sizes, seed, gamma):
+    @given(sizes=SF_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]), eta=ETA)
+    def prop(sizes, seed, gamma, eta):
         nx, nu, nq, nv = sizes
+        n_eta, eta_to_q = eta
         rng = np.random.default_rng(seed)
-        sf = rs.state_feedback_system(rng, nx, nu)
-        p = rs.random_ren(rng, "lipschitz", nx, nu, nq, nv, gamma=gamma)
+        sf = rs.state_feedback_system(rng, nx, nu, n_eta=n_eta)
+        p = rs.random_ren(rng, "lipschitz", nx + (n_eta if eta_to_q else 0), nu, nq, nv,
+                          gamma=gamma)
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
         bound = sf.lipschitz_bound(analysis.ren_bounds(p).gamma)
         m = models.prepare(p)[0]
         gains = [_attack(sf.task, m, rng, T, _state(sf.task, m, rng, 3, xhat_zero=True),
-                         zero_v=True) for T in (horizon, 4 * horizon)]
+                         zero_v=True, policy=policy, n_eta=n_eta)
+                 for T in (horizon, 4 * horizon)]
         assert max(gains) <= bound, (gains, bound)
         worst.add(gain_T=gains[0] / bound, gain_4T=gains[1] / bound,
                   growth_4T_over_T=gains[1] / gains[0])
+        worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
 
 
 def test_thm2_thm5_sf_gain_does_not_grow(record_property):
-    """Thm 2.1 / Thm 5: w -> z = [x; u] is Lipschitz with the horizon-free bound
-    |[I; -K]| sigma_b (|B| gamma_Q + 1) + gamma_Q (ytilde_t = w_{t-1}, base loop
-    contracting with sigma_b = beta_b / (1 - alpha_b)); the attack at T and 4T stays
-    below it."""
-    _run(record_property, _thm2_gain, FAST_GAIN, "thm2_gain")
+    """Thm 2.1 / Thm 5: (eta, w) -> z = [x; u] is Lipschitz, eta (n_eta in {1, 2})
+    entering plant, predictor and base controller (u = -K y + K_eta eta + utilde) and,
+    on half the systems, Q = Q(eta, ytilde). Horizon-free bound
+    |[I; -K]| sigma_b (|B| gamma_Q + |[I, M]|) + |K_eta| + gamma_Q with M = B_eta +
+    B K_eta (ytilde_t = w_{t-1}, base loop contracting with sigma_b = beta_b /
+    (1 - alpha_b)); the attack (moving eta and w) at T and 4T stays below it."""
+    w = _run(record_property, _thm2_gain, FAST_GAIN, "thm2_gain")
+    assert set(w.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, w.counts
 
 
 @pytest.mark.slow

@@ -9,9 +9,14 @@ in the docstring of ``test_theory_contraction.py``; the rows for this module:
 test                                          paper result (label)           Table 1 row
 ============================================= ============================== ===========
 test_thm1_lti_closed_loop_contracts           Thm 1.1 ``thm:youla-lti``      1
+test_thm1_lti_contracts_under_common_eta      Thm 1.1 (common eta, Q(eta,    1
+                                              ytilde))
 test_thm1_thm5_lti_gain_does_not_grow         Thm 1.1, Thm 5                 1
-                                              ``thm:youla-decoupled``
-test_destabilising_q_gain_grows               (contrast for the above)       1
+                                              ``thm:youla-decoupled``:
+                                              (eta, d) -> z
+test_eta_to_z_is_the_base_loop                Thm 1.1 / Prop 1: the eta      1
+                                              part of the bound, exactly
+test_destabilising_q_gain_grows               (contrast for the gain test)   1
 test_prop1_innovations_do_not_depend_on_q     Prop 1 ``prop:innov-system``   1, 2, 8
                                               (LTI, state feedback, Cor 1)
 test_prop1_contrast_coupled_innovations       Ex 1 ``ex:counter-example-1``  8
@@ -23,6 +28,12 @@ computed from certificates: the REN's LMI certificate, Lyapunov metrics of A - B
 A - LC, and H-infinity norms (python-control) of the LTI parts. Each property test
 prints (``-s``) and records (``record_property``) how many systems it saw and the worst
 ratio measured / bound (< 1 passes).
+
+The theorems claim the map (eta, d) -> z is Lipschitz, with eta the known exogenous
+input. The eta tests give the random plants a known input (``n_eta`` in {1, 2}) through
+plant and observer (B_eta) and the base controller's feedforward (K_eta), and on half
+the systems (hypothesis draws the flag; each run checks that both kinds occurred) feed
+it to the Youla parameter, Q = Q(eta, ytilde). The other tests keep eta = 0.
 """
 from __future__ import annotations
 
@@ -60,13 +71,24 @@ def _noise(task, rng, horizon: int, batch: int, scale: float = 1.0):
             scale * rng.standard_normal((horizon, ny, batch)))
 
 
-def _draw_lti(sizes, seed, kind, gamma=2.0):
+def _draw_lti(sizes, seed, kind, gamma=2.0, n_eta=0, eta_to_q=False):
+    """Random LTI loop and REN Q; with ``n_eta`` a known input eta in plant, observer
+    and base controller, and with ``eta_to_q`` Q = Q(eta, ytilde) (n_eta = 0 gives the
+    draws of the d-only tests)."""
     nx, nu, ny, nq, nv = sizes
     rng = np.random.default_rng(seed)
-    lti = rs.lti_system(rng, nx, nu, ny)
-    p = rs.random_ren(rng, kind, ny, nu, nq, nv, gamma=gamma,
+    lti = rs.lti_system(rng, nx, nu, ny, n_eta=n_eta)
+    p = rs.random_ren(rng, kind, ny + (n_eta if eta_to_q else 0), nu, nq, nv, gamma=gamma,
                       alpha_bar=rng.uniform(0.5, 0.95))
     return rng, lti, p
+
+
+def _eta(rng, horizon: int, n_eta: int, batch: int, scale: float = 2.0):
+    """A known input sequence (T, n_eta, B), or None for n_eta = 0."""
+    return scale * rng.standard_normal((horizon, n_eta, batch)) if n_eta else None
+
+
+ETA = st.tuples(st.integers(1, 2), st.booleans())        # n_eta, eta into Q
 
 
 LTI_SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),
@@ -77,16 +99,26 @@ LTI_SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),
 # Theorem 1, part 1: contraction
 # ---------------------------------------------------------------------------------
 
-def _thm1_contraction(worst: Worst, horizon: int = 300):
-    @given(sizes=LTI_SIZES, seed=SEEDS, kind=KINDS)
-    def prop(sizes, seed, kind):
-        rng, lti, p = _draw_lti(sizes, seed, kind)
+def _thm1_contraction(worst: Worst, horizon: int = 300, with_eta: bool = False):
+    # without eta the d-only property (eta = 0: the task has no eta matrices)
+    eta_draws = ETA if with_eta else st.just((0, False))
+
+    @given(sizes=LTI_SIZES, seed=SEEDS, kind=KINDS, eta=eta_draws)
+    def prop(sizes, seed, kind, eta):
+        n_eta, eta_to_q = eta
+        rng, lti, p = _draw_lti(sizes, seed, kind, n_eta=n_eta, eta_to_q=eta_to_q)
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
         qb = analysis.ren_bounds(p)
+        # the same certificate: eta is common to both trajectories and enters additively
+        # (plant, observer, base) or as a common input of Q, so it cancels from every
+        # difference the cascade xtilde -> q -> xhat is built on
         cert = lti.contraction_certificate(qb)
         m = models.prepare(p)[0]
         sa, sb = _state(lti.task, m, rng, 3), _state(lti.task, m, rng, 3)
         W, V = _noise(lti.task, rng, horizon, 3)
-        rec_a, rec_b = analysis.record_pair(lti.task, POLICY, m, sa, sb, W, V, prepared=True)
+        E = _eta(rng, horizon, n_eta, 3)
+        rec_a, rec_b = analysis.record_pair(lti.task, policy, m, sa, sb, W, V, prepared=True,
+                                            E=E)
         dist = np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)             # (T + 1, 3)
         t = np.arange(horizon + 1)[:, None]
         floor = 1e-12 * max(1.0, np.max(np.abs(rec_a.chi)))               # rounding
@@ -98,6 +130,8 @@ def _thm1_contraction(worst: Worst, horizon: int = 300):
         alpha_hat, _ = analysis.contraction_estimate(dist)
         assert np.all(alpha_hat <= cert.rho), (alpha_hat, cert.rho)
         worst.add(envelope=ratio, rate=float(np.max(alpha_hat)) / cert.rho)
+        if with_eta:
+            worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
 
 
@@ -113,46 +147,117 @@ def test_thm1_lti_closed_loop_contracts_slow(record_property):
     _run(record_property, _thm1_contraction, SLOW, "thm1_contraction")
 
 
+def _thm1_contraction_eta(worst: Worst):
+    return _thm1_contraction(worst, with_eta=True)
+
+
+def test_thm1_lti_contracts_under_common_eta(record_property):
+    """Thm 1.1 with a known input: the same loop with eta (n_eta in {1, 2}, |eta_t| ~ 2)
+    entering plant, observer and base controller, and Q = Q(eta, ytilde) on half the
+    systems. Two trajectories from different initial states under the same (eta, d)
+    still meet the certified envelope |dchi_t| <= beta rho^t |dchi_0| and rate."""
+    w = _run(record_property, _thm1_contraction_eta, FAST, "thm1_contraction_eta")
+    assert set(w.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, w.counts
+
+
+@pytest.mark.slow
+def test_thm1_lti_contracts_under_common_eta_slow(record_property):
+    _run(record_property, _thm1_contraction_eta, SLOW, "thm1_contraction_eta")
+
+
 # ---------------------------------------------------------------------------------
 # Theorem 1, part 1 and Theorem 5: a Lipschitz bound that does not grow with T
 # ---------------------------------------------------------------------------------
 
-def _attack(task, m, rng, horizon, pairs=3, iterations=20, **kw):
-    """Best incremental gain over random starting pairs from random equal states."""
+def _attack(task, m, rng, horizon, pairs=3, iterations=20, policy=POLICY, n_eta=0, **kw):
+    """Best incremental gain over random starting pairs from random equal states; with
+    ``n_eta`` the pairs differ in eta too and the attack moves it (drawn last, so
+    n_eta = 0 keeps the d-only draws)."""
     s0 = _state(task, m, rng, pairs)
     Wa, Va = _noise(task, rng, horizon, pairs)
     Wb, Vb = _noise(task, rng, horizon, pairs)
     Wb, Vb = Wa + 0.5 * Wb, Va + 0.5 * Vb
-    res = analysis.gain_attack(task, POLICY, m, s0, Wa, Va, Wb, Vb, iterations=iterations,
-                               prepared=True, **kw)
+    Ea, Eb = _eta(rng, horizon, n_eta, pairs, 1.0), _eta(rng, horizon, n_eta, pairs, 0.5)
+    if n_eta:
+        Eb = Ea + Eb
+    res = analysis.gain_attack(task, policy, m, s0, Wa, Va, Wb, Vb, iterations=iterations,
+                               prepared=True, Ea=Ea, Eb=Eb, **kw)
     return float(np.max(res.gain))
 
 
 def _thm1_gain(worst: Worst, horizon: int = 25):
-    @given(sizes=LTI_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]))
-    def prop(sizes, seed, gamma):
-        rng, lti, p = _draw_lti(sizes, seed, "lipschitz", gamma)
-        bound = lti.lipschitz_bound(analysis.ren_bounds(p).gamma)
+    @given(sizes=LTI_SIZES, seed=SEEDS, gamma=st.sampled_from([0.5, 2.0, 8.0]), eta=ETA)
+    def prop(sizes, seed, gamma, eta):
+        n_eta, eta_to_q = eta
+        rng, lti, p = _draw_lti(sizes, seed, "lipschitz", gamma, n_eta, eta_to_q)
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
+        bound = lti.lipschitz_bound(analysis.ren_bounds(p).gamma, eta_to_q=eta_to_q)
         m = models.prepare(p)[0]
-        g_short = _attack(lti.task, m, rng, horizon)
-        g_long = _attack(lti.task, m, rng, 4 * horizon)
+        g_short = _attack(lti.task, m, rng, horizon, policy=policy, n_eta=n_eta)
+        g_long = _attack(lti.task, m, rng, 4 * horizon, policy=policy, n_eta=n_eta)
         # the certified gamma_cl holds at both horizons: it does not grow with T
         assert g_short <= bound and g_long <= bound, (g_short, g_long, bound)
         worst.add(gain_T=g_short / bound, gain_4T=g_long / bound,
                   growth_4T_over_T=g_long / g_short)
+        worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
 
 
 def test_thm1_thm5_lti_gain_does_not_grow(record_property):
-    """Thm 1.1 / Thm 5: (w, v) -> z = [x; u] is Lipschitz with the horizon-free bound
-    gamma_cl = |G_zd| + |G_zu| gamma_Q |T_yd| (H-inf norms, gamma_Q the REN's certified
-    bound); the gradient attack (our adjoint) at horizons T and 4T stays below it."""
-    _run(record_property, _thm1_gain, FAST_GAIN, "thm1_gain")
+    """Thm 1.1 / Thm 5: (eta, d) -> z = [x; u] is Lipschitz, eta (n_eta in {1, 2})
+    entering plant, observer and base controller and, on half the systems, the REN Q =
+    Q(eta, ytilde). Horizon-free bound gamma_cl = |G_z(eta,d)| + |G_zu| gamma_Q t_q
+    (H-inf norms of the base loop from [eta; d] and from utilde; t_q = |T_yd|, or the
+    gain max(|T_yd|, 1) of (eta, d) -> [ytilde; eta] when Q reads eta; gamma_Q the REN's
+    certified bound); the gradient attack (our adjoint, moving eta, w and v) at horizons
+    T and 4T stays below it."""
+    w = _run(record_property, _thm1_gain, FAST_GAIN, "thm1_gain")
+    assert set(w.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, w.counts
 
 
 @pytest.mark.slow
 def test_thm1_thm5_lti_gain_does_not_grow_slow(record_property):
     _run(record_property, _thm1_gain, SLOW_GAIN, "thm1_gain")
+
+
+def _eta_channel(worst: Worst, horizon: int = 60):
+    @given(sizes=LTI_SIZES, seed=SEEDS, n_eta=st.integers(1, 2))
+    def prop(sizes, seed, n_eta):
+        rng, lti, p = _draw_lti(sizes, seed, "lipschitz", 2.0, n_eta)
+        m = models.prepare(p)[0]
+        s0 = _state(lti.task, m, rng, 3)
+        W, V = _noise(lti.task, rng, horizon, 3)
+        Ea, Eb = _eta(rng, horizon, n_eta, 3), _eta(rng, horizon, n_eta, 3)
+        rec = [analysis.record(lti.task, POLICY, m, s0, W, V, prepared=True, E=E)
+               for E in (Ea, Eb)]
+        dz = np.concatenate([rec[0].x[:-1] - rec[1].x[:-1], rec[0].u - rec[1].u], axis=1)
+        # the same difference through the base loop's state-space data alone
+        Acl, B_ed, Cz, D_ed = lti.eta_d_transfer()
+        B_e, D_e = B_ed[:, :n_eta], D_ed[:, :n_eta]
+        xi = np.zeros((Acl.shape[0], 3))                          # (x, xhat) difference
+        dz_lti = np.empty_like(dz)
+        for t in range(horizon):
+            dz_lti[t] = Cz @ xi + D_e @ (Ea[t] - Eb[t])
+            xi = Acl @ xi + B_e @ (Ea[t] - Eb[t])
+        err = _rel(dz, dz_lti, dz, rec[0].x)
+        assert err <= 10.0, err                  # equal to 1e-11 of the signal size
+        assert np.max(np.abs(dz)) > 1e-3         # and eta does move z
+        worst.add(mismatch_in_1e12=err)
+    return prop
+
+
+def test_eta_to_z_is_the_base_loop(record_property):
+    """The eta part of the Theorem 1 bound, checked exactly: with d common and
+    Q = Q(ytilde), eta does not reach the innovations (Prop 1), so two trajectories
+    from the same state differ by the response of the LTI base loop G_z,eta to
+    eta^a - eta^b (:meth:`LTISystem.eta_d_transfer`, the data whose H-inf norm enters
+    gamma_cl): equal to 1e-11 relative (measured: below 1e-12)."""
+    _run(record_property, _eta_channel, FAST, "eta_channel")
+
+
+@pytest.mark.slow
+def test_eta_to_z_is_the_base_loop_slow(record_property):
+    _run(record_property, _eta_channel, SLOW, "eta_channel")
 
 
 def _destabilised(p: ren.DirectREN, radius: float = 1.1) -> ren.PreparedREN:

@@ -14,11 +14,13 @@ Measurements (forward and adjoint through our own closed loop)
 function                  what it measures
 ========================= ==========================================================
 ``record``                full closed-loop state chi_t = [x; xhat; s2; q; s1] over time
-``trajectory_distance``   |chi^a_t - chi^b_t|, same (w, v), two initial states
+``trajectory_distance``   |chi^a_t - chi^b_t|, same (eta, w, v), two initial states
 ``contraction_estimate``  (alpha_hat, kappa_hat) with |dchi_t| <= kappa alpha^t |dchi_0|
-``incremental_gain``      ||z^a - z^b||_T / ||d^a - d^b||_T, z = [x; u], d = [w; v]
+``incremental_gain``      ||z^a - z^b||_T / ||(eta^a, d^a) - (eta^b, d^b)||_T, z = [x; u],
+                          d = [w; v] (eta optional)
 ``gain_attack``           gradient ascent of that ratio on the input pair, using
-                          ``rollout_noise_vjp`` (our BPTT with the noise cotangents)
+                          ``closed_loop.rollout_inputs_vjp`` (our BPTT with the input
+                          cotangents)
 ``model_incremental_gain``  ||out^a - out^b||_T / ||r^a - r^b||_T of a model alone (a
                           learned Q or the converse Q_K), by power iteration with the
                           model's own BPTT (``models.rollout_vjp``)
@@ -49,6 +51,7 @@ symbol     shape            meaning                                     paper
 ========== ================ =========================================== ==================
 chi        (T + 1, n, B)    stacked closed-loop state                   chi_t, Sec. V-B
 d          (T, nw + ny, B)  unknown inputs [w; v]                       eqn:system
+eta        (T, n_eta, B)    known exogenous input (optional, ``E``)     eqn:system
 z          (T, nx + nu, B)  performance output [x; u]                   eqn:system
 W, V       (T, nw, B),      process and measurement noise               w_t, v_t
            (T, ny, B)
@@ -57,8 +60,11 @@ kappa,beta ()               overshoot                                   dfn:cont
 gamma1     ()               tube radius per unit ||d||_inf              eqn:tube-contraction
 ========== ================ =========================================== ==================
 
-The known input eta of the paper has no channel in :mod:`youla_ref.closed_loop` (no
-experiment uses one), so every input pair here is d = (w, v) only.
+The known input eta enters the closed loop as in :mod:`youla_ref.closed_loop`
+(additively and linearly in the plant, observer and base controller, and optionally as
+extra inputs of the Youla parameter). Every function takes it as an optional keyword
+(``E`` shared by a pair, or ``Ea``, ``Eb`` per member); without it eta = 0 and the
+input pair is d = (w, v) only, as the paper's experiments have it.
 """
 from __future__ import annotations
 
@@ -110,7 +116,7 @@ def _evaluable(theta: Any, prepared: bool) -> Any:
 
 def record(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
            state0: closed_loop.LoopState, W: np.ndarray, V: np.ndarray,
-           prepared: bool = False) -> Record:
+           prepared: bool = False, *, E: np.ndarray | None = None) -> Record:
     """Forward rollout with :func:`closed_loop.step`, keeping every state.
 
     :func:`closed_loop.simulate` keeps x and xhat only; the contraction tests need the
@@ -122,14 +128,17 @@ def record(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
         evaluable model (e.g. a :class:`models.StaticMap` or an ExplicitREN)
     state0 : LoopState with batch B
     W, V : (T, nw, B), (T, ny, B)
+    E : (T, n_eta, B) known input, or None (eta = 0)
     """
     m = _evaluable(theta, prepared)
     horizon = W.shape[0]
+    closed_loop._check_eta(task, policy, m, state0, E, horizon)
     state = state0
     chi, x, xhat, q = [stack_state(state)], [state.x], [state.xhat], [state.q]
     u, y, ytilde = [], [], []
     for t in range(horizon):
-        state, sig, _ = closed_loop.step(task, policy, m, state, W[t], V[t])
+        state, sig, _ = closed_loop.step(task, policy, m, state, W[t], V[t],
+                                         None if E is None else E[t])
         chi.append(stack_state(state))
         x.append(state.x)
         xhat.append(state.xhat)
@@ -153,31 +162,36 @@ def _split(rec: Record, batch: int) -> tuple[Record, Record]:
 
 def record_pair(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
                 state_a: closed_loop.LoopState, state_b: closed_loop.LoopState,
-                W: np.ndarray, V: np.ndarray, prepared: bool = False
-                ) -> tuple[Record, Record]:
+                W: np.ndarray, V: np.ndarray, prepared: bool = False, *,
+                E: np.ndarray | None = None) -> tuple[Record, Record]:
     """Records of two trajectories under the same inputs (one rollout, 2B columns).
 
-    state_a, state_b : LoopStates with batch B; W (T, nw, B), V (T, ny, B) shared.
+    state_a, state_b : LoopStates with batch B; W (T, nw, B), V (T, ny, B) and the
+    known input E (T, n_eta, B) (None: eta = 0) shared.
     """
     batch = state_a.x.shape[-1]
+    E2 = None if E is None else np.concatenate([E, E], axis=-1)
     rec = record(task, policy, theta, _cat_states(state_a, state_b),
-                 np.concatenate([W, W], axis=-1), np.concatenate([V, V], axis=-1), prepared)
+                 np.concatenate([W, W], axis=-1), np.concatenate([V, V], axis=-1), prepared,
+                 E=E2)
     return _split(rec, batch)
 
 
 def trajectory_distance(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
                         state_a: closed_loop.LoopState, state_b: closed_loop.LoopState,
-                        W: np.ndarray, V: np.ndarray, prepared: bool = False) -> np.ndarray:
-    """|chi^a_t - chi^b_t| for t = 0..T: two closed-loop trajectories, same (w, v).
+                        W: np.ndarray, V: np.ndarray, prepared: bool = False, *,
+                        E: np.ndarray | None = None) -> np.ndarray:
+    """|chi^a_t - chi^b_t| for t = 0..T: two closed-loop trajectories, same (eta, w, v).
 
     chi = [x; xhat; s2; q; s1] is the whole plant-plus-controller state (Definition 1,
-    ``dfn:contraction``, applied to the closed loop with input (w, v)).
+    ``dfn:contraction``, applied to the closed loop with input (eta, w, v)); E
+    (T, n_eta, B) or None (eta = 0).
 
     Returns
     -------
     distances : (T + 1, B) Euclidean distances per time and batch column
     """
-    rec_a, rec_b = record_pair(task, policy, theta, state_a, state_b, W, V, prepared)
+    rec_a, rec_b = record_pair(task, policy, theta, state_a, state_b, W, V, prepared, E=E)
     return np.linalg.norm(rec_a.chi - rec_b.chi, axis=-2)
 
 
@@ -266,24 +280,38 @@ class PairDistanceCost:
                 np.concatenate([u_bar_a, -u_bar_a], axis=-1))
 
 
+def _eta_pair(Ea: np.ndarray | None, Eb: np.ndarray | None):
+    """Both members' known inputs, a missing one being eta = 0; (None, None) for none."""
+    if Ea is None and Eb is None:
+        return None, None
+    Ea = np.zeros_like(Eb) if Ea is None else np.asarray(Ea, dtype=np.float64)
+    Eb = np.zeros_like(Ea) if Eb is None else np.asarray(Eb, dtype=np.float64)
+    return Ea, Eb
+
+
 def pair_rollout(task: closed_loop.Task, policy: closed_loop.Policy, m: Any,
                  state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
-                 Wb: np.ndarray, Vb: np.ndarray):
-    """Rollout of P pairs from the same initial states under inputs (d^a, d^b).
+                 Wb: np.ndarray, Vb: np.ndarray, *, Ea: np.ndarray | None = None,
+                 Eb: np.ndarray | None = None):
+    """Rollout of P pairs from the same initial states under inputs (eta^a, d^a),
+    (eta^b, d^b).
 
     state0 : LoopState with batch P (both members of pair j start from column j)
     Wa, Wb : (T, nw, P); Va, Vb : (T, ny, P)
+    Ea, Eb : (T, n_eta, P) known inputs (a missing one is 0; both None: no eta)
 
     Returns
     -------
     S_z : (P,) sum_t |z^a_t - z^b_t|^2 over t = 0..T-1 (z = [x; u])
-    cache : closed_loop.RolloutCache, for :func:`rollout_noise_vjp`
+    cache : closed_loop.RolloutCache, for :func:`closed_loop.rollout_inputs_vjp`
     """
     pair_task = dataclasses.replace(task, cost=PairDistanceCost())
     P = state0.x.shape[-1]
+    Ea, Eb = _eta_pair(Ea, Eb)
+    E = None if Ea is None else np.concatenate([Ea, Eb], axis=-1)
     G, _, cache = closed_loop.rollout(pair_task, policy, m, _cat_states(state0, state0),
                                       np.concatenate([Wa, Wb], axis=-1),
-                                      np.concatenate([Va, Vb], axis=-1))
+                                      np.concatenate([Va, Vb], axis=-1), E=E)
     return G[:, :P].sum(axis=0), cache
 
 
@@ -293,8 +321,11 @@ def rollout_noise_vjp(G_bar: np.ndarray, cache: closed_loop.RolloutCache):
     Adjoint recursion (lambda_t the LoopState cotangent at step t):
 
         lambda_T = 0,
-        (lambda_t, _, (W_bar_t, V_bar_t)) = closed_loop.step_vjp(lambda_{t+1}, G_bar_t, cache_t),
-        t = T-1, ..., 0.
+        (lambda_t, _, (W_bar_t, V_bar_t, _)) = closed_loop.step_vjp(lambda_{t+1}, G_bar_t,
+                                                                     cache_t),
+        t = T-1, ..., 0
+
+    (:func:`closed_loop.rollout_inputs_vjp`, which also returns eta's cotangent).
 
     Parameters
     ----------
@@ -305,14 +336,8 @@ def rollout_noise_vjp(G_bar: np.ndarray, cache: closed_loop.RolloutCache):
     -------
     W_bar : (T, nw, B), V_bar : (T, ny, B), state0_bar : LoopState
     """
-    task, policy, m, steps, state0 = cache
-    lam = closed_loop.LoopState(*(np.zeros_like(getattr(state0, f.name))
-                                  for f in dataclasses.fields(closed_loop.LoopState)))
-    W_bar, V_bar = [None] * len(steps), [None] * len(steps)
-    for t in reversed(range(len(steps))):
-        lam, _, (W_bar[t], V_bar[t]) = closed_loop.step_vjp(task, policy, m, lam, G_bar[t],
-                                                           steps[t])
-    return np.stack(W_bar), np.stack(V_bar), lam
+    bars = closed_loop.rollout_inputs_vjp(G_bar, cache)
+    return bars.W_bar, bars.V_bar, bars.state0_bar
 
 
 def _sq(A: np.ndarray) -> np.ndarray:
@@ -322,25 +347,34 @@ def _sq(A: np.ndarray) -> np.ndarray:
 
 def incremental_gain(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
                      state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
-                     Wb: np.ndarray, Vb: np.ndarray, prepared: bool = False) -> np.ndarray:
-    """||z^a - z^b||_T / ||d^a - d^b||_T from equal initial states (Definition 3).
+                     Wb: np.ndarray, Vb: np.ndarray, prepared: bool = False, *,
+                     Ea: np.ndarray | None = None, Eb: np.ndarray | None = None
+                     ) -> np.ndarray:
+    """||z^a - z^b||_T / ||(eta^a, d^a) - (eta^b, d^b)||_T from equal initial states
+    (Definition 3, the map (eta, d) -> z of Theorems 1, 2 and 5).
 
-    z_t = [x_t; u_t] and d_t = [w_t; v_t] for t = 0..T-1 (eqn:system). With d^b = 0
-    from the origin (an equilibrium) it is the finite-gain ratio ||z||/||d||
-    (Definition 4, ``dfn:l2-stability``).
+    z_t = [x_t; u_t], d_t = [w_t; v_t] and eta_t for t = 0..T-1 (eqn:system); the input
+    norm is that of the stacked difference, sqrt(||deta||^2 + ||dw||^2 + ||dv||^2).
+    Without Ea and Eb, eta = 0 and the ratio is ||dz|| / ||dd||. With d^b = 0 from the
+    origin (an equilibrium) it is the finite-gain ratio ||z||/||d|| (Definition 4,
+    ``dfn:l2-stability``).
 
     Parameters
     ----------
     state0 : LoopState with batch P, the common initial state of each pair
     Wa, Wb : (T, nw, P); Va, Vb : (T, ny, P)
+    Ea, Eb : (T, n_eta, P) known inputs (a missing one is 0), or both None
 
     Returns
     -------
     gain : (P,)
     """
     m = _evaluable(theta, prepared)
-    S_z, _ = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb)
+    Ea, Eb = _eta_pair(Ea, Eb)
+    S_z, _ = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb, Ea=Ea, Eb=Eb)
     S_d = _sq(Wa - Wb) + _sq(Va - Vb)
+    if Ea is not None:
+        S_d = S_d + _sq(Ea - Eb)
     return np.sqrt(S_z / S_d)
 
 
@@ -353,45 +387,57 @@ class GainAttack(NamedTuple):
     Wb: np.ndarray
     Vb: np.ndarray
     history: np.ndarray    # (iterations + 1, P) best ratio after each iteration
+    Ea: np.ndarray | None = None   # (T, n_eta, P), when the attack was given eta
+    Eb: np.ndarray | None = None
 
 
-def _ratio_and_grad(task, policy, m, state0, d, attack_w, attack_v, fix_b):
-    """R = S_z / S_d per pair and dR/d(Wa, Va, Wb, Vb) (masked to the attacked parts)."""
-    Wa, Va, Wb, Vb = d
-    S_z, cache = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb)
-    dW, dV = Wa - Wb, Va - Vb
-    S_d = _sq(dW) + _sq(dV)
+def _ratio_and_grad(task, policy, m, state0, d, keep):
+    """R = S_z / S_d per pair and dR/d(Wa, Va, Ea, Wb, Vb, Eb) (masked to ``keep``).
+
+    Ea, Eb have 0 rows when the attack has no eta (then eta = 0 in the loop)."""
+    Wa, Va, Ea, Wb, Vb, Eb = d
+    with_eta = Ea.shape[-2] > 0
+    S_z, cache = pair_rollout(task, policy, m, state0, Wa, Va, Wb, Vb,
+                              Ea=Ea if with_eta else None, Eb=Eb if with_eta else None)
+    deltas = (Wa - Wb, Va - Vb, Ea - Eb)
+    S_d = sum(_sq(a) for a in deltas)
     R = S_z / S_d
     P = S_z.shape[0]
     G_bar = np.zeros((Wa.shape[0], 2 * P))
     G_bar[:, :P] = 1.0 / S_d                          # dR/dS_z = 1 / S_d
-    W_bar, V_bar, _ = rollout_noise_vjp(G_bar, cache)
+    bars = closed_loop.rollout_inputs_vjp(G_bar, cache)
+    E_bar = bars.E_bar if with_eta else np.zeros(Ea.shape[:-1] + (2 * P,))
     # R = S_z / S_d: the S_d part is -R / S_d * dS_d, dS_d/d(a) = 2 d(a-b) = -dS_d/d(b)
     c = R / S_d
-    grads = [W_bar[..., :P] - 2 * c * dW, V_bar[..., :P] - 2 * c * dV,
-             W_bar[..., P:] + 2 * c * dW, V_bar[..., P:] + 2 * c * dV]
-    grads = [g if k else np.zeros_like(g)
-             for g, k in zip(grads, _attacked(attack_w, attack_v, fix_b))]
+    in_bars = (bars.W_bar, bars.V_bar, E_bar)
+    grads = ([g[..., :P] - 2 * c * dl for g, dl in zip(in_bars, deltas)]
+             + [g[..., P:] + 2 * c * dl for g, dl in zip(in_bars, deltas)])
+    grads = [g if k else np.zeros_like(g) for g, k in zip(grads, keep)]
     return R, grads
 
 
-def _attacked(attack_w: bool, attack_v: bool, fix_b: bool) -> list[bool]:
-    """Which of (Wa, Va, Wb, Vb) the attack moves."""
-    return [attack_w, attack_v, attack_w and not fix_b, attack_v and not fix_b]
+def _attacked(attack_w: bool, attack_v: bool, attack_eta: bool, fix_b: bool) -> list[bool]:
+    """Which of (Wa, Va, Ea, Wb, Vb, Eb) the attack moves."""
+    return [attack_w, attack_v, attack_eta,
+            attack_w and not fix_b, attack_v and not fix_b, attack_eta and not fix_b]
 
 
 def gain_attack(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
                 state0: closed_loop.LoopState, Wa: np.ndarray, Va: np.ndarray,
                 Wb: np.ndarray, Vb: np.ndarray, iterations: int = 20,
                 step_size: float = 0.3, attack_w: bool = True, attack_v: bool = True,
-                fix_b: bool = False, prepared: bool = False) -> GainAttack:
-    """Maximise ||z^a - z^b||_T / ||d^a - d^b||_T over the input pair by gradient ascent.
+                fix_b: bool = False, prepared: bool = False, *,
+                Ea: np.ndarray | None = None, Eb: np.ndarray | None = None,
+                attack_eta: bool = True) -> GainAttack:
+    """Maximise ||z^a - z^b||_T / ||(eta^a, d^a) - (eta^b, d^b)||_T over the input pair
+    by gradient ascent.
 
     Each pair takes normalised steps d <- d + lr |d| g/|g| on its attacked inputs (the
-    gradient of R = ||dz||^2/||dd||^2 from :func:`rollout_noise_vjp`, i.e. our own
-    closed-loop adjoint, not finite differences), with a per-pair step that grows by
-    1.5 after an accepted step and halves after a rejected one (so the ratio never
-    decreases). The returned ratio is a *lower* bound on the true incremental gain.
+    gradient of R = ||dz||^2/||(deta, dd)||^2 from
+    :func:`closed_loop.rollout_inputs_vjp`, i.e. our own closed-loop adjoint, not
+    finite differences), with a per-pair step that grows by 1.5 after an accepted step
+    and halves after a rejected one (so the ratio never decreases). The returned ratio
+    is a *lower* bound on the true incremental gain.
 
     Parameters
     ----------
@@ -399,18 +445,26 @@ def gain_attack(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
     Wa, Va, Wb, Vb : initial input pairs, (T, nw, P), (T, ny, P); d^a != d^b
     attack_w, attack_v : which channels are optimised (e.g. attack_v=False when v = 0,
         the state-feedback case)
-    fix_b : keep d^b fixed (finite gain: d^b = 0 from the origin)
+    fix_b : keep (eta^b, d^b) fixed (finite gain: d^b = 0 from the origin)
+    Ea, Eb : (T, n_eta, P) initial known inputs (a missing one is 0); both None: eta = 0
+        and not attacked (the map d -> z)
+    attack_eta : optimise eta too (when given)
 
     Returns
     -------
     GainAttack with the best gain per pair (not squared) and its inputs
     """
     m = _evaluable(theta, prepared)
-    d = [np.array(a, dtype=np.float64) for a in (Wa, Va, Wb, Vb)]
-    keep = _attacked(attack_w, attack_v, fix_b)
+    Ea, Eb = _eta_pair(Ea, Eb)
+    with_eta = Ea is not None
+    if not with_eta:                                   # 0 rows: eta = 0, nothing to move
+        Ea = Eb = np.zeros(Wa.shape[:1] + (0,) + Wa.shape[2:])
+    d = [np.array(a, dtype=np.float64) for a in (Wa, Va, Ea, Wb, Vb, Eb)]
+    keep = _attacked(attack_w, attack_v, attack_eta and with_eta, fix_b)
     if not any(keep):
-        raise ValueError("gain_attack has nothing to attack (attack_w = attack_v = False)")
-    R, grads = _ratio_and_grad(task, policy, m, state0, d, attack_w, attack_v, fix_b)
+        raise ValueError("gain_attack has nothing to attack (attack_w = attack_v = False "
+                         "and no eta attacked)")
+    R, grads = _ratio_and_grad(task, policy, m, state0, d, keep)
     lr = np.full(R.shape, float(step_size))
     history = [np.sqrt(R)]
     for _ in range(iterations):
@@ -418,15 +472,17 @@ def gain_attack(task: closed_loop.Task, policy: closed_loop.Policy, theta: Any,
         d_norm = np.sqrt(sum(_sq(a) for a, k in zip(d, keep) if k))
         scale = lr * np.maximum(d_norm, 1e-12) / np.maximum(g_norm, 1e-300)
         trial = [a + scale * g for a, g in zip(d, grads)]
-        R_new, grads_new = _ratio_and_grad(task, policy, m, state0, trial, attack_w,
-                                           attack_v, fix_b)
+        R_new, grads_new = _ratio_and_grad(task, policy, m, state0, trial, keep)
         better = R_new > R
         d = [np.where(better, t, a) for t, a in zip(trial, d)]
         grads = [np.where(better, gn, g) for gn, g in zip(grads_new, grads)]
         R = np.where(better, R_new, R)
         lr = np.where(better, 1.5 * lr, 0.5 * lr)
         history.append(np.sqrt(R))
-    return GainAttack(np.sqrt(R), *d, np.stack(history))
+    Wa, Va, Ea, Wb, Vb, Eb = d
+    if not with_eta:
+        Ea = Eb = None
+    return GainAttack(np.sqrt(R), Wa, Va, Wb, Vb, np.stack(history), Ea, Eb)
 
 
 def model_incremental_gain(m: Any, q0: np.ndarray, R: np.ndarray, rng: np.random.Generator,

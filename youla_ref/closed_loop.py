@@ -13,27 +13,48 @@ residual   W2(y)                                  u = Kx xhat + Ky y + W1(model(
 blackbox   W2(y)                                  u = W1(model(...))   (no observer, no base)
 ========== ===================================== ==========================================
 
+(with ``eta_to_model`` the model's input is [W2(...); eta]; the base control of youla and
+residual gains E_b eta when the task has ``eta_base``.)
+
 Step order (every signal from the state at step t; then all states update)::
 
     1 y = C x + v                      5 (s1+, utilde) = W1(s1, out)
-    2 ytilde = y - C_o xhat            6 u = Kx xhat + Ky y + utilde
-    3 (s2+, r) = W2(s2, ytilde | y)    7 xhat+ = f_o(xhat, y, u)
-    4 (q+, out) = model(q, r)          8 g = cost(x, u);  9 x+ = f(x, u) + Bw w
+    2 ytilde = y - C_o xhat            6 u = Kx xhat + Ky y + E_b eta + utilde
+    3 (s2+, r) = W2(s2, ytilde | y)    7 xhat+ = f_o(xhat, y, u) + E_o eta
+    4 (q+, out) = model(q, r | [r; eta])
+                                       8 g = cost(x, u);  9 x+ = f(x, u) + Bw w + E_p eta
 
 The adjoint runs 9 -> 1 (:func:`step_vjp`). A rollout stores one cache per step; its
 adjoint is a plain reversed time loop carrying the state cotangent, and the model's
 parameter cotangents are formed once per window (:func:`models.params_vjp`).
 
+Known exogenous input eta (main.tex eqns. ``eqn:system``, ``eqn:youla-ctrl``: the
+plant f(x, eta, u), the observer f_o(xhat, eta, u, y), the base controller
+k(s, eta, y) and the Youla parameter Q(eta, ytilde) all see it). It enters additively
+and linearly, as in the LTI and state-feedback settings of Theorems 1, 2 and 5, through
+three optional matrices of the :class:`Task` (E_p = ``eta_plant``, E_o =
+``eta_observer``, E_b = ``eta_base``; observer correctness A3 wants E_o = E_p), and,
+with ``Policy(eta_to_model=True)``, as extra rows of the learned model's input
+[r; eta] (so Q = Q(eta, ytilde); eta bypasses the filter W2). A rollout takes it as an
+optional sequence ``E``; without one, eta = 0. The black-box policy has no observer and
+no base controller, so there eta reaches only the plant and (optionally) the model.
+eta is an input, not a state: the state adjoint only loses the eta rows of the model's
+input cotangent, and :func:`rollout_inputs_vjp` returns eta's own cotangent.
+
 Symbols (``lead`` = optional ensemble axes, B = batch)
 
-====== ================= ===========================================
-x      (*lead, nx, B)    plant state
-xhat   (*lead, nxo, B)   observer state (0 rows for black-box)
-s2, s1 (*lead, n, B)     input / output filter states (0 rows: none)
-q      (*lead, nq, B)    learned model state
-W      (T, *lead, nw, B) process noise, V (T, *lead, ny, B) measurement noise
-G      (T, *lead, B)     stage costs g_t
-====== ================= ===========================================
+====== ==================== ===========================================
+x      (*lead, nx, B)       plant state
+xhat   (*lead, nxo, B)      observer state (0 rows for black-box)
+s2, s1 (*lead, n, B)        input / output filter states (0 rows: none)
+q      (*lead, nq, B)       learned model state
+W      (T, *lead, nw, B)    process noise, V (T, *lead, ny, B) measurement noise
+E      (T, *lead, n_eta, B) known exogenous input eta_t (optional)
+E_p    (nx, n_eta)          ``Task.eta_plant``: x+ += E_p eta
+E_o    (nxo, n_eta)         ``Task.eta_observer``: xhat+ += E_o eta
+E_b    (nu, n_eta)          ``Task.eta_base``: u_b += E_b eta
+G      (T, *lead, B)        stage costs g_t
+====== ==================== ===========================================
 
 The window loss is J = (1/T) sum_t mean_B g_t (experiments.md Sec. 0.5), per model of
 the ensemble.
@@ -48,9 +69,9 @@ import numpy as np
 from . import blocks, fused, models, tree
 from .blocks import T
 
-__all__ = ["Task", "Policy", "LoopState", "initial_state", "step", "step_vjp",
-           "rollout", "rollout_vjp", "loss_and_grad", "simulate", "Trajectory",
-           "cost_sums", "ARCHITECTURES"]
+__all__ = ["Task", "Policy", "LoopState", "initial_state", "eta_size", "step", "step_vjp",
+           "rollout", "rollout_vjp", "InputCotangents", "rollout_inputs_vjp",
+           "loss_and_grad", "simulate", "Trajectory", "cost_sums", "ARCHITECTURES"]
 
 ARCHITECTURES = ("youla", "residual", "blackbox")
 
@@ -63,6 +84,11 @@ class Task:
     is a :class:`blocks.BaseController`. ``sample_x0(rng, batch)`` and
     ``sample_noise(rng, batch, horizon) -> (W, V)`` draw episodes and windows in the
     experiment's order (used by :mod:`youla_ref.train`).
+
+    The known input eta enters through the optional matrices ``eta_plant`` E_p
+    (nx, n_eta), ``eta_observer`` E_o (nxo, n_eta) and ``eta_base`` E_b (nu, n_eta)
+    (module docstring; any subset, with one n_eta). None of them (the default) is a
+    task without eta.
     """
 
     plant: Any
@@ -72,15 +98,49 @@ class Task:
     name: str = "task"
     sample_x0: Callable | None = None
     sample_noise: Callable | None = None
+    eta_plant: np.ndarray | None = None
+    eta_observer: np.ndarray | None = None
+    eta_base: np.ndarray | None = None
+
+    def __post_init__(self):
+        given = [k for k in _ETA_FIELDS if getattr(self, k) is not None]
+        if not given:
+            return
+        first = getattr(self, given[0])
+        n_eta = np.shape(first)[1] if np.ndim(first) == 2 else None
+        rows = {"eta_plant": lambda: self.plant.sizes[0],
+                "eta_observer": lambda: self.observer.nx,
+                "eta_base": lambda: self.plant.sizes[1]}
+        for k in given:
+            object.__setattr__(self, k, blocks.as_matrix(k, getattr(self, k),
+                                                         (rows[k](), n_eta)))
+
+    @property
+    def n_eta(self) -> int:
+        """Rows of eta that the plant, observer or base controller read (0: no eta)."""
+        for k in _ETA_FIELDS:
+            M = getattr(self, k)
+            if M is not None:
+                return M.shape[1]
+        return 0
+
+
+_ETA_FIELDS = ("eta_plant", "eta_observer", "eta_base")
 
 
 @dataclass(frozen=True)
 class Policy:
-    """How the learned model is wired in: architecture and filters (W2 in, W1 out)."""
+    """How the learned model is wired in: architecture and filters (W2 in, W1 out).
+
+    ``eta_to_model`` feeds the model [r; eta] instead of r (r = W2's output), so that
+    Q = Q(eta, ytilde) (main.tex eq. ``eqn:youla-param``); its input size must then be
+    n_r + n_eta.
+    """
 
     architecture: str = "youla"
     W2: blocks.LinearSS | None = None
     W1: blocks.LinearSS | None = None
+    eta_to_model: bool = False
 
     def __post_init__(self):
         if self.architecture not in ARCHITECTURES:
@@ -139,8 +199,29 @@ class StepCache(NamedTuple):
     W1: Any
 
 
-def step(task: Task, policy: Policy, m: Any, state: LoopState, w: np.ndarray, v: np.ndarray):
+def _r_size(task: Task, policy: Policy) -> int:
+    """Rows of r, the output of the input filter W2."""
+    return _filter(policy.W2, task.plant.C.shape[0]).sizes[2]
+
+
+def eta_size(task: Task, policy: Policy, m: Any) -> int:
+    """n_eta of the loop: the task's eta matrices, else (``eta_to_model``) the model's
+    inputs beyond r, else 0 (no eta channel)."""
+    if task.n_eta:
+        return task.n_eta
+    if policy.eta_to_model:
+        return models.sizes(m)[0] - _r_size(task, policy)
+    return 0
+
+
+def step(task: Task, policy: Policy, m: Any, state: LoopState, w: np.ndarray, v: np.ndarray,
+         eta: np.ndarray | None = None):
     """One closed-loop step (order in the module docstring).
+
+    Parameters
+    ----------
+    w : (*lead, nw, B), v : (*lead, ny, B)
+    eta : (*lead, n_eta, B) known input, or None (eta = 0; the eta terms are skipped)
 
     Returns
     -------
@@ -149,22 +230,36 @@ def step(task: Task, policy: Policy, m: Any, state: LoopState, w: np.ndarray, v:
     arch = policy.architecture
     ny = task.plant.C.shape[0]
     W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, models.sizes(m)[2])
+    with_eta = eta is not None
     y = task.plant.C @ state.x + v                                     # 1 (ny, B)
     if arch == "blackbox":
         ytilde = y
     else:
         ytilde = y - task.observer.C @ state.xhat                      # 2 innovation
     s2_next, r, c_w2 = W2.step(state.s2, ytilde if arch == "youla" else y)   # 3
-    q_next, out, c_model = models.step(m, state.q, r)                  # 4
+    r_in = r
+    if policy.eta_to_model:
+        # Q = Q(eta, ytilde): the model reads [r; eta], with eta = 0 when none is given
+        eta_q = eta if with_eta else np.zeros(r.shape[:-2] + (eta_size(task, policy, m),
+                                                              r.shape[-1]))
+        r_in = np.concatenate([r, eta_q], axis=-2)                     # (n_r + n_eta, B)
+    q_next, out, c_model = models.step(m, state.q, r_in)               # 4
     s1_next, utilde, c_w1 = W1.step(state.s1, out)                     # 5
     if arch == "blackbox":
         u = utilde                                                     # 6
         xhat_next, c_obs = state.xhat, None
     else:
-        u = task.base.Kx @ state.xhat + task.base.Ky @ y + utilde      # 6
+        u_b = task.base.Kx @ state.xhat + task.base.Ky @ y             # 6 base controller
+        if with_eta and task.eta_base is not None:
+            u_b = u_b + task.eta_base @ eta                            #   k(s, eta, y)
+        u = u_b + utilde
         xhat_next, c_obs = task.observer.step(state.xhat, y, u)        # 7
+        if with_eta and task.eta_observer is not None:
+            xhat_next = xhat_next + task.eta_observer @ eta
     g, c_cost = task.cost.stage(state.x, u)                            # 8
     x_next, c_plant = task.plant.step(state.x, u, w)                   # 9
+    if with_eta and task.eta_plant is not None:
+        x_next = x_next + task.eta_plant @ eta
     state_next = LoopState(x=x_next, xhat=xhat_next, s2=s2_next, q=q_next, s1=s1_next)
     return (state_next, StepSignals(y, ytilde, r, u, g),
             StepCache(c_model, c_obs, c_cost, c_plant, c_w2, c_w1))
@@ -183,15 +278,23 @@ def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
     -------
     state_bar : LoopState
     model_terms : (q_next_bar, out_bar, aux) for :func:`models.params_vjp`
-    noise_bars : (w_bar (*lead, nw, B), v_bar (*lead, ny, B)), the cotangents of this
-        step's noise (used by the gain attacks of :mod:`youla_ref.analysis`)
+    input_bars : (w_bar (*lead, nw, B), v_bar (*lead, ny, B), eta_bar (*lead, n_eta, B)),
+        the cotangents of this step's inputs (used by the gain attacks of
+        :mod:`youla_ref.analysis`); eta_bar is None for a loop without an eta channel,
+        and is the cotangent at eta = 0 when the step was run without one
     """
     arch = policy.architecture
     ny = task.plant.C.shape[0]
     W2, W1 = _filter(policy.W2, ny), _filter(policy.W1, models.sizes(m)[2])
-    # 9 x+ = f(x, u) + Bw w
+    n_eta = eta_size(task, policy, m)
+    # 9 x+ = f(x, u) + Bw w + E_p eta
     x_bar, u_bar = task.plant.step_vjp(state_next_bar.x, cache.plant)
     w_bar = _noise_vjp(task.plant, state_next_bar.x)
+    eta_bar = None
+    if n_eta:
+        eta_bar = np.zeros(x_bar.shape[:-2] + (n_eta, x_bar.shape[-1]))
+        if task.eta_plant is not None:
+            eta_bar = eta_bar + T(task.eta_plant) @ state_next_bar.x
     # 8 g = cost(x, u): x and u also feed the plant, cotangents add
     x_bar_c, u_bar_c = task.cost.stage_vjp(g_bar, cache.cost)
     x_bar = x_bar + x_bar_c
@@ -200,17 +303,26 @@ def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
         xhat_bar = state_next_bar.xhat
         y_bar = np.zeros(x_bar.shape[:-2] + (ny, x_bar.shape[-1]))
     else:
-        # 7 xhat+ = f_o(xhat, y, u)
+        # 7 xhat+ = f_o(xhat, y, u) + E_o eta: eta also feeds the plant, cotangents add
         xhat_bar, y_bar, u_bar_o = task.observer.step_vjp(state_next_bar.xhat, cache.observer)
         u_bar = u_bar + u_bar_o
-        # 6 u = Kx xhat + Ky y + utilde
+        if n_eta and task.eta_observer is not None:
+            eta_bar = eta_bar + T(task.eta_observer) @ state_next_bar.xhat
+        # 6 u = Kx xhat + Ky y + E_b eta + utilde
         xhat_bar = xhat_bar + T(task.base.Kx) @ u_bar
         y_bar = y_bar + T(task.base.Ky) @ u_bar
+        if n_eta and task.eta_base is not None:
+            eta_bar = eta_bar + T(task.eta_base) @ u_bar
     utilde_bar = u_bar
     # 5 W1
     s1_bar, out_bar = W1.step_vjp(state_next_bar.s1, utilde_bar, cache.W1)
     # 4 model (signal part; its parameter part is summed over the window later)
     q_bar, r_bar, aux = models.step_vjp_signals(cache.model, state_next_bar.q, out_bar)
+    if policy.eta_to_model:
+        # the model read [r; eta]: the eta rows are eta's (an input, not a state)
+        n_r = W2.sizes[2]
+        eta_bar = eta_bar + r_bar[..., n_r:, :]
+        r_bar = r_bar[..., :n_r, :]
     # 3 W2
     s2_bar, e_bar = W2.step_vjp(state_next_bar.s2, r_bar, cache.W2)
     # 2 ytilde = y - C_o xhat  (youla);  residual and black-box feed y itself
@@ -222,7 +334,7 @@ def step_vjp(task: Task, policy: Policy, m: Any, state_next_bar: LoopState,
     # 1 y = C x + v: the measurement cotangent is also v's
     x_bar = x_bar + T(task.plant.C) @ y_bar
     state_bar = LoopState(x=x_bar, xhat=xhat_bar, s2=s2_bar, q=q_bar, s1=s1_bar)
-    return state_bar, (state_next_bar.q, out_bar, aux), (w_bar, y_bar)
+    return state_bar, (state_next_bar.q, out_bar, aux), (w_bar, y_bar, eta_bar)
 
 
 def _noise_vjp(plant: Any, x_next_bar: np.ndarray) -> np.ndarray:
@@ -255,23 +367,69 @@ def _check_noise(task: Task, state0: LoopState, W: np.ndarray, V: np.ndarray) ->
     return W.shape[0]
 
 
+def _check_eta(task: Task, policy: Policy, m: Any, state0: LoopState,
+               E: np.ndarray | None, horizon: int) -> None:
+    """Validate the known input E (T, *lead, n_eta, B) and the model's input size."""
+    lead, B = state0.x.shape[:-2], state0.x.shape[-1]
+    n_r, n_in = _r_size(task, policy), models.sizes(m)[0]
+    if task.n_eta:
+        n_eta = task.n_eta
+    elif isinstance(E, np.ndarray) and E.ndim >= 2:
+        n_eta = E.shape[-2]                    # only the model reads eta
+    else:
+        n_eta = eta_size(task, policy, m)
+    if policy.eta_to_model and (n_eta < 1 or n_in != n_r + n_eta):
+        raise ValueError(f"with eta_to_model the model reads [r; eta], so its input size "
+                         f"must be n_r + n_eta = {n_r} + {max(n_eta, 1)}, got {n_in}")
+    if E is None:
+        return
+    if not (task.n_eta or policy.eta_to_model):
+        raise ValueError("E is given but nothing reads eta: set the task's eta_plant, "
+                         "eta_observer or eta_base, or Policy(eta_to_model=True)")
+    if not isinstance(E, np.ndarray) or E.shape != (horizon,) + lead + (n_eta, B):
+        raise ValueError(f"E must have shape ({horizon}, *{lead}, {n_eta}, {B}) "
+                         f"(T, *lead, n_eta, B), got {getattr(E, 'shape', type(E).__name__)}")
+    if not np.all(np.isfinite(E)):
+        raise ValueError("E has non-finite entries")
+
+
+def _check_inputs(task: Task, policy: Policy, m: Any, state0: LoopState, W: np.ndarray,
+                  V: np.ndarray, E: np.ndarray | None) -> int:
+    horizon = _check_noise(task, state0, W, V)
+    _check_eta(task, policy, m, state0, E, horizon)
+    return horizon
+
+
 def rollout(task: Task, policy: Policy, m: Any, state0: LoopState, W: np.ndarray,
-            V: np.ndarray):
+            V: np.ndarray, *, E: np.ndarray | None = None):
     """T steps from ``state0``, storing the caches for :func:`rollout_vjp`.
+
+    E : (T, *lead, n_eta, B) known input, or None (eta = 0)
 
     Returns
     -------
     G : (T, *lead, B) stage costs, state_T : LoopState, cache : RolloutCache
     """
-    horizon = _check_noise(task, state0, W, V)
+    horizon = _check_inputs(task, policy, m, state0, W, V, E)
     state = state0
     G = np.empty((horizon,) + state0.x.shape[:-2] + (state0.x.shape[-1],))
     caches = []
     for t in range(horizon):
-        state, sig, c = step(task, policy, m, state, W[t], V[t])
+        state, sig, c = step(task, policy, m, state, W[t], V[t], None if E is None else E[t])
         G[t] = sig.g
         caches.append(c)
     return G, state, RolloutCache(task, policy, m, caches, state0)
+
+
+def _bptt(G_bar: np.ndarray, cache: RolloutCache, state_T_bar: LoopState | None):
+    """The reversed time loop shared by the two rollout adjoints: lambda_0, the model
+    terms of every step and the input cotangents of every step."""
+    task, policy, m, steps, state0 = cache
+    lam = state_T_bar if state_T_bar is not None else tree.zeros_like(_state_like(cache))
+    terms, input_bars = [None] * len(steps), [None] * len(steps)
+    for t in reversed(range(len(steps))):
+        lam, terms[t], input_bars[t] = step_vjp(task, policy, m, lam, G_bar[t], steps[t])
+    return lam, terms, input_bars
 
 
 def rollout_vjp(G_bar: np.ndarray, cache: RolloutCache, state_T_bar: LoopState | None = None):
@@ -283,19 +441,46 @@ def rollout_vjp(G_bar: np.ndarray, cache: RolloutCache, state_T_bar: LoopState |
         (lambda_t, terms_t) = step_vjp(lambda_{t+1}, G_bar_t, cache_t),  t = T-1, ..., 0,
         m_bar = params_vjp(m, {model caches}, {terms}).
 
+    eta is an input, not a state, so it does not change the recursion (step_vjp drops
+    its rows of the model's input cotangent); :func:`rollout_inputs_vjp` returns it.
+
     Returns
     -------
     m_bar : model cotangent (same type as m), state0_bar : LoopState
     """
-    task, policy, m, steps, state0 = cache
-    lam = state_T_bar if state_T_bar is not None else tree.zeros_like(_state_like(cache))
-    terms = [None] * len(steps)
-    for t in reversed(range(len(steps))):
-        lam, terms[t], _ = step_vjp(task, policy, m, lam, G_bar[t], steps[t])
+    m, steps = cache.m, cache.steps
+    lam, terms, _ = _bptt(G_bar, cache, state_T_bar)
     q_next_bars, out_bars, auxes = zip(*terms)
     m_bar = models.params_vjp(m, [c.model for c in steps], list(auxes), list(q_next_bars),
                               list(out_bars))
     return m_bar, lam
+
+
+class InputCotangents(NamedTuple):
+    """Cotangents of a rollout's inputs (time-first) and of its initial state."""
+
+    W_bar: np.ndarray          # (T, *lead, nw, B)
+    V_bar: np.ndarray          # (T, *lead, ny, B)
+    E_bar: np.ndarray | None   # (T, *lead, n_eta, B); None without an eta channel
+    state0_bar: LoopState
+
+
+def rollout_inputs_vjp(G_bar: np.ndarray, cache: RolloutCache,
+                       state_T_bar: LoopState | None = None) -> InputCotangents:
+    """BPTT of :func:`rollout` with respect to its input sequences (W, V, E).
+
+    The recursion of :func:`rollout_vjp`, keeping what each step adjoint returns for
+    its inputs instead of the model terms:
+
+        (lambda_t, _, (W_bar_t, V_bar_t, E_bar_t)) = step_vjp(lambda_{t+1}, G_bar_t, cache_t).
+
+    E_bar is the cotangent of eta (at eta = 0 if the rollout had no E) whenever the loop
+    has an eta channel. Used by the gain attacks of :mod:`youla_ref.analysis`.
+    """
+    lam, _, input_bars = _bptt(G_bar, cache, state_T_bar)
+    W_bar, V_bar, E_bar = zip(*input_bars)
+    E_bar = None if E_bar[0] is None else np.stack(E_bar)
+    return InputCotangents(np.stack(W_bar), np.stack(V_bar), E_bar, lam)
 
 
 def _state_like(cache: RolloutCache) -> LoopState:
@@ -303,7 +488,8 @@ def _state_like(cache: RolloutCache) -> LoopState:
 
 
 def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
-                  V: np.ndarray, loss_divisor: int | None = None, path: str = "auto"):
+                  V: np.ndarray, loss_divisor: int | None = None, path: str = "auto", *,
+                  E: np.ndarray | None = None):
     """Window loss J = (1/T) sum_t mean_B g_t and its gradient in the *direct* parameters.
 
     Parameters
@@ -315,7 +501,8 @@ def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: 
         authors' last-window bug (experiments.md Sec. 0.10: T_ep instead of T_w).
     path : "auto" uses :mod:`youla_ref.fused` (the loop as one linear system plus the
         REN's neurons, same numbers to rounding) when it applies, else "generic", the
-        block-by-block step below.
+        block-by-block step below. A loop with eta always takes the generic path.
+    E : (T, *lead, n_eta, B) known input, or None (eta = 0)
 
     Returns
     -------
@@ -323,10 +510,10 @@ def loss_and_grad(task: Task, policy: Policy, theta: Any, state0: LoopState, W: 
         the sum of the ensemble's losses, i.e. each model's own gradient),
         state_T : LoopState to carry into the next window
     """
-    if _use_fused(task, policy, theta, path):
+    if _use_fused(task, policy, theta, path, E):
         return fused.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     m, prep_cache = models.prepare(theta)                 # once per window
-    G, state_T, cache = rollout(task, policy, m, state0, W, V)
+    G, state_T, cache = rollout(task, policy, m, state0, W, V, E=E)
     horizon, batch = G.shape[0], G.shape[-1]
     divisor = horizon if loss_divisor is None else loss_divisor
     loss = G.sum(axis=0).mean(axis=-1) / divisor
@@ -347,27 +534,30 @@ class Trajectory(NamedTuple):
     state_T: LoopState
 
 
-def _use_fused(task: Task, policy: Policy, theta: Any, path: str) -> bool:
+def _use_fused(task: Task, policy: Policy, theta: Any, path: str,
+               E: np.ndarray | None = None) -> bool:
     if path not in ("auto", "generic", "fused"):
         raise ValueError(f"path must be 'auto', 'generic' or 'fused', got {path!r}")
-    ok = fused.supports(task, policy, theta)
+    # the fused composite has no eta columns: a loop with eta takes the generic path
+    ok = fused.supports(task, policy, theta) and E is None
     if path == "fused" and not ok:
         raise ValueError("the fused path needs a shared-matrix LinearPlant, a LinearObserver, "
-                         "a QuadraticCost and REN parameters")
+                         "a QuadraticCost, REN parameters and no known input eta")
     return ok and path != "generic"
 
 
 def simulate(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.ndarray,
-             V: np.ndarray, prepared: bool = False, path: str = "auto") -> Trajectory:
+             V: np.ndarray, prepared: bool = False, path: str = "auto", *,
+             E: np.ndarray | None = None) -> Trajectory:
     """Forward-only rollout for plots and long tests: no caches are kept.
 
     ``theta`` are trainable parameters (prepared here) or, with ``prepared=True``, an
-    evaluable model. ``path`` as in :func:`loss_and_grad`.
+    evaluable model. ``path`` and ``E`` (T, *lead, n_eta, B) as in :func:`loss_and_grad`.
     """
-    if not prepared and _use_fused(task, policy, theta, path):
+    if not prepared and _use_fused(task, policy, theta, path, E):
         return fused.simulate(task, policy, theta, state0, W, V)
     m = theta if prepared else models.prepare(theta)[0]
-    horizon = _check_noise(task, state0, W, V)
+    horizon = _check_inputs(task, policy, m, state0, W, V, E)
     lead, B = state0.x.shape[:-2], state0.x.shape[-1]
     nx, nu, nw, ny = task.plant.sizes
     X = np.empty((horizon + 1,) + lead + (nx, B))
@@ -378,14 +568,15 @@ def simulate(task: Task, policy: Policy, theta: Any, state0: LoopState, W: np.nd
     X[0], Xhat[0] = state0.x, state0.xhat
     state = state0
     for t in range(horizon):
-        state, sig, _ = step(task, policy, m, state, W[t], V[t])
+        state, sig, _ = step(task, policy, m, state, W[t], V[t], None if E is None else E[t])
         X[t + 1], Xhat[t + 1], U[t], Y[t], G[t] = state.x, state.xhat, sig.u, sig.y, sig.g
     return Trajectory(X, Xhat, U, Y, G, state)
 
 
 def cost_sums(task: Task, policy: Policy, theta: Any, state0: LoopState,
               noise: Callable[[int, int], tuple[np.ndarray, np.ndarray]], horizon: int,
-              prepared: bool = False) -> tuple[np.ndarray, LoopState]:
+              prepared: bool = False, *, E: np.ndarray | None = None
+              ) -> tuple[np.ndarray, LoopState]:
     """Forward rollout that keeps only each column's summed stage cost.
 
     For long, wide rollouts (the cart-pole mass sweep: 7500 columns x 6400 steps), where
@@ -394,6 +585,8 @@ def cost_sums(task: Task, policy: Policy, theta: Any, state0: LoopState,
     t0, t0 + 1, ..., of a length n >= 1 it chooses, shapes (n, *lead, nw, B) and
     (n, *lead, ny, B) (steps past ``horizon`` are ignored). It is called until the
     chunks cover 0..horizon-1. Each step is :func:`step`, as in :func:`simulate`.
+    ``E`` (horizon, *lead, n_eta, B) is the known input of the whole horizon, or None
+    (eta = 0); a read-only ``np.broadcast_to`` view keeps a repeated one small.
 
     Returns
     -------
@@ -404,6 +597,7 @@ def cost_sums(task: Task, policy: Policy, theta: Any, state0: LoopState,
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     m = theta if prepared else models.prepare(theta)[0]
+    _check_eta(task, policy, m, state0, E, horizon)
     g_sum = np.zeros(state0.x.shape[:-2] + state0.x.shape[-1:])
     state, t0 = state0, 0
     while t0 < horizon:
@@ -414,7 +608,8 @@ def cost_sums(task: Task, policy: Policy, theta: Any, state0: LoopState,
                              f"and V, got {len(W)} and {len(V)}")
         _check_noise(task, state, W[:n], V[:n])
         for t in range(n):
-            state, sig, _ = step(task, policy, m, state, W[t], V[t])
+            eta = None if E is None else E[t0 + t]
+            state, sig, _ = step(task, policy, m, state, W[t], V[t], eta)
             g_sum += sig.g
         t0 += n
     return g_sum, state

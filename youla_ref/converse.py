@@ -50,8 +50,9 @@ Lipschitz base controller. For an LTI plant and observer, xhat'_{t+1} = A xhat' 
 + L ytilde, so the state matrix of Q_K is the nominal closed loop of K with (A, B, C):
 condition (b) holds exactly when K stabilises the plant (Theorem 1.2 as a corollary).
 
-Known inputs eta: the paper's maps carry eta_t; the library's closed loops have none
-(:mod:`youla_ref.closed_loop`), so every map here drops it.
+Known inputs eta: the paper's maps carry eta_t. The closed loop of
+:mod:`youla_ref.closed_loop` has an optional eta channel, but the construction here is
+for loops without one (Q_K reads ytilde only), so every map drops it.
 
 Symbols (``lead`` = optional ensemble axes, B = batch; paper eq. in brackets)
 

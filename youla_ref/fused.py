@@ -34,8 +34,10 @@ __all__ = ["supports", "compose", "Composite", "loss_and_grad", "simulate"]
 
 def supports(task: Any, policy: Any, theta: Any) -> bool:
     """True for a shared-matrix LinearPlant, a LinearObserver (unless black-box), a
-    QuadraticCost, linear filters and REN parameters."""
+    QuadraticCost, linear filters and REN parameters, in a loop without the known input
+    eta (the composite has no eta columns; such loops take the generic path)."""
     return (isinstance(theta, ren.DirectREN)
+            and not task.n_eta and not policy.eta_to_model
             and isinstance(task.plant, blocks.LinearPlant) and not task.plant.per_sample
             and isinstance(task.cost, blocks.QuadraticCost)
             and (policy.architecture == "blackbox"

@@ -56,11 +56,22 @@ B, C    (nx, nu),    input, measurement                   eqn:system
         (ny, nx)
 K, L    (nu, nx),    LQR gain, Kalman predictor gain      eqn:linear-Kb
         (nx, ny)
+B_eta,  (nx, n_eta), known input into plant and observer, f(x, eta, u) of eqn:system
+K_eta   (nu, n_eta)  feedforward of the base controller   k(s, eta, y), eqn:base-controller
 P       (n, n)       contraction metric                   dfn:contraction
 ======= ============ ==================================== ==========================
 
 The plants have Bw = I (w is added to the state, as in eqn:system), so d = [w; v]
 has nx + ny entries.
+
+Known exogenous inputs. With ``n_eta`` > 0 the LTI, partially observed and
+state-feedback generators add a known input eta (n_eta) that enters additively and
+linearly, f(x, eta, u) = f(x) + B u + B_eta eta, with the same B_eta in the observer
+(so A3, observer correctness, still holds and eta cancels from the innovations) and a
+feedforward term in the base controller, u_b = -K xhat + K_eta eta (state feedback:
+u_b = -K y + K_eta eta). B_eta (nx, n_eta) and K_eta (nu, n_eta) are standard normal,
+drawn after everything else, so n_eta = 0 (the default) gives the same draws as
+before. They become the task's ``eta_plant``, ``eta_observer`` and ``eta_base``.
 """
 from __future__ import annotations
 
@@ -270,6 +281,27 @@ def _lqg(A, B, C, rng: np.random.Generator | None = None):
     return K, L
 
 
+def _eta_matrices(rng: np.random.Generator, nx: int, nu: int, n_eta: int):
+    """(B_eta (nx, n_eta), K_eta (nu, n_eta)) standard normal, or (None, None) without
+    drawing anything when n_eta = 0 (so the generators' draws do not change)."""
+    if n_eta < 0:
+        raise ValueError(f"n_eta must be >= 0, got {n_eta}")
+    if n_eta == 0:
+        return None, None
+    return rng.standard_normal((nx, n_eta)), rng.standard_normal((nu, n_eta))
+
+
+def _with_eta(task: closed_loop.Task, B_eta, K_eta) -> closed_loop.Task:
+    """The task with eta into plant and observer (B_eta) and base controller (K_eta)."""
+    if B_eta is None:
+        return task
+    return dataclasses.replace(task, eta_plant=B_eta, eta_observer=B_eta, eta_base=K_eta)
+
+
+def _norm_eta(M: np.ndarray | None) -> float:
+    return 0.0 if M is None else _norm2(M)
+
+
 def contracting_map(rng: np.random.Generator, nx: int, nf: int | None = None,
                     share: float = 0.5, radius: tuple[float, float] = (0.3, 0.95)
                     ) -> tuple[TanhMap, Contraction]:
@@ -329,6 +361,8 @@ class LTISystem:
 
     observer : metric of the observer error xtilde+ = (A - LC) xtilde (+ w - L v)
     base : metric of xhat+ = (A - BK) xhat (+ inputs)
+    B_eta, K_eta : the known input eta into plant and observer, and the base
+        controller's feedforward u_b = -K xhat + K_eta eta (None: no eta)
     """
 
     task: closed_loop.Task
@@ -339,6 +373,12 @@ class LTISystem:
     L: np.ndarray
     observer: Contraction
     base: Contraction
+    B_eta: np.ndarray | None = None
+    K_eta: np.ndarray | None = None
+
+    @property
+    def n_eta(self) -> int:
+        return 0 if self.B_eta is None else self.B_eta.shape[1]
 
     def contraction_certificate(self, qb: RENBounds, margin: float = 0.25
                                 ) -> analysis.Cascade:
@@ -380,21 +420,46 @@ class LTISystem:
                 np.hstack([np.zeros((ny, nx)), np.eye(ny)]))
         return G_zd, G_zu, T_yd
 
-    def lipschitz_bound(self, gamma_q: float) -> float:
-        """gamma_cl with ||dz||_T <= gamma_cl ||dd||_T from equal initial states.
+    def eta_d_transfer(self):
+        """State-space data (A, B, C, D) of G_z(eta,d): [eta; d] -> z of the base loop
+        (utilde = 0), state (x, xhat). eta enters x+ and xhat+ as (B_eta + B K_eta) eta
+        (through the plant, the observer copy and the feedforward) and u as K_eta eta.
+        Without eta it is G_zd of :meth:`transfer_matrices`."""
+        (Acl, Bd, Cz, Dzd), _, _ = self.transfer_matrices()
+        if self.B_eta is None:
+            return Acl, Bd, Cz, Dzd
+        nx = self.A.shape[0]
+        M = self.B_eta + self.B @ self.K_eta                        # (nx, n_eta)
+        B_eta_cl = np.vstack([M, M])
+        D_eta = np.vstack([np.zeros((nx, self.n_eta)), self.K_eta])
+        return Acl, np.hstack([B_eta_cl, Bd]), Cz, np.hstack([D_eta, Dzd])
 
-        Theorem 5's series composition: ytilde = T_yd d is independent of utilde
-        (Prop. 1), utilde = Q(ytilde) is gamma_q-Lipschitz, and z = G_zd d + G_zu utilde,
-        so gamma_cl = |G_zd|_inf + |G_zu|_inf gamma_q |T_yd|_inf (python-control).
+    def lipschitz_bound(self, gamma_q: float, eta_to_q: bool = False) -> float:
+        """gamma_cl with ||dz||_T <= gamma_cl ||(deta, dd)||_T from equal initial states.
+
+        Theorem 5's series composition: ytilde = T_yd d is independent of utilde and of
+        eta (Prop. 1; eta cancels from xtilde = x - xhat as the observer copies B_eta),
+        utilde = Q(ytilde) or, with ``eta_to_q``, Q(eta, ytilde) is gamma_q-Lipschitz in
+        its whole input, and z = G_z(eta,d) [eta; d] + G_zu utilde (:meth:`eta_d_transfer`),
+        so
+
+            gamma_cl = |G_z(eta,d)|_inf + |G_zu|_inf gamma_q t_q,
+
+        with t_q = |T_yd|_inf the gain (eta, d) -> ytilde, or with ``eta_to_q``
+        t_q = max(|T_yd|_inf, 1), the gain (eta, d) -> [ytilde; eta] (the two outputs
+        read disjoint inputs, so the squares add: |T_yd d|^2 + |eta|^2). H-infinity
+        norms from python-control. Without eta this is |G_zd| + |G_zu| gamma_q |T_yd|.
         """
-        G_zd, G_zu, T_yd = self.transfer_matrices()
-        return (analysis.hinf_norm(*G_zd)
-                + analysis.hinf_norm(*G_zu) * gamma_q * analysis.hinf_norm(*T_yd))
+        _, G_zu, T_yd = self.transfer_matrices()
+        t_yd = analysis.hinf_norm(*T_yd)
+        t_q = max(t_yd, 1.0) if eta_to_q else t_yd
+        return (analysis.hinf_norm(*self.eta_d_transfer())
+                + analysis.hinf_norm(*G_zu) * gamma_q * t_q)
 
 
 def lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
-               radius: tuple[float, float] = (0.6, 1.3), random_weights: bool = False
-               ) -> LTISystem:
+               radius: tuple[float, float] = (0.6, 1.3), random_weights: bool = False,
+               n_eta: int = 0) -> LTISystem:
     """A random LTI plant x+ = A x + B u + w, y = C x + v with an LQG base controller.
 
     A has spectral radius drawn from ``radius`` (possibly unstable); K = LQR(I, I) and
@@ -403,17 +468,20 @@ def lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
     random positive definite matrices G G^T / n + 0.1 I instead (drawn after C), so the
     base controller is a generic LQG design. Base controller u = -K xhat (Kx = -K,
     Ky = 0); observer xhat+ = A xhat + B u + L (y - C xhat). Cost x^T x + u^T u (a
-    placeholder).
+    placeholder). With ``n_eta`` > 0 a known input eta enters as B_eta eta in plant
+    and observer and K_eta eta in the base controller (module docstring; drawn last).
     """
     A = _random_A(rng, nx, radius)
     B = rng.standard_normal((nx, nu))
     C = rng.standard_normal((ny, nx))
     K, L = _lqg(A, B, C, rng if random_weights else None)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
     task = closed_loop.Task(LinearPlant(A, B, np.eye(nx), C), LinearObserver(A, B, C, L),
                             BaseController(-K, np.zeros((nu, ny))),
                             QuadraticCost(np.eye(nx), np.eye(nu)), "random-lti")
-    return LTISystem(task, A, B, C, K, L, linear_contraction(A - L @ C),
-                     linear_contraction(A - B @ K))
+    return LTISystem(_with_eta(task, B_eta, K_eta), A, B, C, K, L,
+                     linear_contraction(A - L @ C), linear_contraction(A - B @ K),
+                     B_eta, K_eta)
 
 
 # ---------------------------------------------------------------------------------
@@ -441,6 +509,8 @@ class PartiallyObservedSystem:
         (u, y) (A2: contracting; its update is |L|-Lipschitz in y)
     base : metric of the base loop G_Kb (plant with u = -K xhat + utilde, xhat its
         state), on the engine's coordinates (x, xhat), under common (d, utilde) (A1)
+    B_eta, K_eta : known input eta into plant and observer, base feedforward (None: no
+        eta). eta enters additively, so under a common eta every certificate holds as is.
     """
 
     task: closed_loop.Task
@@ -451,6 +521,8 @@ class PartiallyObservedSystem:
     L: np.ndarray
     observer: Contraction
     base: Contraction
+    B_eta: np.ndarray | None = None
+    K_eta: np.ndarray | None = None
 
     @property
     def gamma_o(self) -> float:
@@ -541,7 +613,7 @@ class PartiallyObservedSystem:
 
 def partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
                               nf: int | None = None, share: float = 0.5,
-                              radius: tuple[float, float] = (0.6, 1.2)
+                              radius: tuple[float, float] = (0.6, 1.2), n_eta: int = 0
                               ) -> PartiallyObservedSystem:
     """A random partially observed nonlinear plant meeting A1-A4.
 
@@ -557,6 +629,7 @@ def partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: in
     margin 1 - |M|_P (A1: contracting; Lipschitz as its inputs enter linearly), and also
     of the observer's margin 1 - |A - LC|_Po (A2, with Jacobian A - LC + E J F). A3 holds
     by construction, A4 as every map is smooth. The plant itself may be unstable.
+    ``n_eta`` > 0 adds a known input eta (module docstring; drawn last).
     """
     nf = nx if nf is None else nf
     A = _random_A(rng, nx, radius)
@@ -584,10 +657,12 @@ def partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: in
     P_eng = S.T @ base.P @ S
     base = Contraction(0.5 * (P_eng + P_eng.T) / np.linalg.eigvalsh(P_eng)[0], base.alpha)
     f = TanhMap(A, E, F)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
     task = closed_loop.Task(NonlinearPlant(f, B, np.eye(nx), C), NonlinearObserver(f, B, C, L),
                             BaseController(-K, np.zeros((nu, ny))),
                             QuadraticCost(np.eye(nx), np.eye(nu)), "random-po-nonlinear")
-    return PartiallyObservedSystem(task, f, B, C, K, L, observer, base)
+    return PartiallyObservedSystem(_with_eta(task, B_eta, K_eta), f, B, C, K, L, observer,
+                                   base, B_eta, K_eta)
 
 
 def stable_partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
@@ -633,6 +708,8 @@ class StateFeedbackSystem:
 
     base : metric of the base loop x+ = f(x) - BK x (+ B utilde + w), common inputs.
     The paper's d is w alone here (v = 0: perfect state measurement).
+    B_eta, K_eta : known input eta into plant and observer, base feedforward
+        u_b = -K y + K_eta eta (None: no eta)
     """
 
     task: closed_loop.Task
@@ -640,6 +717,8 @@ class StateFeedbackSystem:
     B: np.ndarray
     K: np.ndarray
     base: Contraction
+    B_eta: np.ndarray | None = None
+    K_eta: np.ndarray | None = None
 
     def contraction_certificate(self, qb: RENBounds, margin: float = 0.25
                                 ) -> analysis.Cascade:
@@ -655,21 +734,31 @@ class StateFeedbackSystem:
         return cas._replace(beta=np.sqrt(2.0) * cas.beta)
 
     def lipschitz_bound(self, gamma_q: float) -> float:
-        """gamma_cl with ||dz||_T <= gamma_cl ||dw||_T from equal initial states.
+        """gamma_cl with ||dz||_T <= gamma_cl ||(deta, dw)||_T from equal initial states.
 
-        ||dytilde|| <= ||dw|| (ytilde_t = w_{t-1}), ||dutilde|| <= gamma_q ||dw||, the base
-        loop gives ||dx|| <= sigma_b (|B| ||dutilde|| + ||dw||) with sigma_b = beta_b /
-        (1 - alpha_b) (Lemma 1 summed in l2), and z = [x; -K x + utilde].
+        ||dytilde|| <= ||dw|| (ytilde_t = w_{t-1}: eta cancels, the observer copies
+        B_eta eta), so ||dutilde|| <= gamma_q ||(deta, dw)|| for Q(ytilde) and for
+        Q(eta, ytilde) alike. The base loop x+ = f(x) - BK x + e, e = B utilde + w +
+        M eta with M = B_eta + B K_eta, gives ||dx|| <= sigma_b (|B| ||dutilde|| +
+        |[I, M]| ||(dw, deta)||) with sigma_b = beta_b / (1 - alpha_b) (Lemma 1 summed
+        in l2), and z = [x; -K x + K_eta eta + utilde]:
+
+            gamma_cl = |[I; -K]| sigma_b (|B| gamma_q + |[I, M]|) + |K_eta| + gamma_q.
+
+        Without eta, |[I, M]| = 1 and |K_eta| = 0.
         """
         s_b = self.base.beta / (1.0 - self.base.alpha)
         nx = self.B.shape[0]
+        i_m = 1.0 if self.B_eta is None else _norm2(
+            np.hstack([np.eye(nx), self.B_eta + self.B @ self.K_eta]))
         return (_norm2(np.vstack([np.eye(nx), -self.K])) * s_b
-                * (_norm2(self.B) * gamma_q + 1.0) + gamma_q)
+                * (_norm2(self.B) * gamma_q + i_m) + _norm_eta(self.K_eta) + gamma_q)
 
 
 def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | None = None,
                           share: float = 0.5, radius: tuple[float, float] = (0.6, 1.3),
-                          random_weights: bool = False) -> StateFeedbackSystem:
+                          random_weights: bool = False, n_eta: int = 0
+                          ) -> StateFeedbackSystem:
     """A random full-state-feedback nonlinear plant for Theorem 2.
 
     x+ = A x + E tanh(F x) + B u + w, y = x (v = 0). K = LQR(A, B) with identity
@@ -680,7 +769,9 @@ def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | 
     1 - |A - BK|_P: contracting, and Lipschitz in (w, utilde), with k Lipschitz
     (Theorem 2's hypotheses). The observer predicts xhat_{t+1} = f(y_t) + B u_t, so
     ytilde_t = w_{t-1} (eqn:state-feedback-innovations) with xhat_0 = 0 giving
-    ytilde_0 = x_0 (the paper's w_{-1} := x_0).
+    ytilde_0 = x_0 (the paper's w_{-1} := x_0). ``n_eta`` > 0 adds a known input eta
+    (module docstring; drawn last): B_eta eta into plant and predictor, so ytilde_t is
+    still w_{t-1}, and u_b = -K y + K_eta eta.
     """
     nf = nx if nf is None else nf
     A = _random_A(rng, nx, radius)
@@ -693,11 +784,13 @@ def state_feedback_system(rng: np.random.Generator, nx: int, nu: int, nf: int | 
     per = _with_nonlinearity(lin, A - B @ K, E0, F).alpha - lin.alpha
     scale = share * (1.0 - lin.alpha) / per
     f = TanhMap(A, scale * E0, F)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
     I = np.eye(nx)
     task = closed_loop.Task(NonlinearPlant(f, B, I, I), StateFeedbackObserver(f, B),
                             BaseController(np.zeros((nu, nx)), -K),
                             QuadraticCost(I, np.eye(nu)), "random-state-feedback")
-    return StateFeedbackSystem(task, f, B, K, Contraction(lin.P, lin.alpha + scale * per))
+    return StateFeedbackSystem(_with_eta(task, B_eta, K_eta), f, B, K,
+                               Contraction(lin.P, lin.alpha + scale * per), B_eta, K_eta)
 
 
 # ---------------------------------------------------------------------------------
