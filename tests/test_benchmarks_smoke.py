@@ -95,3 +95,19 @@ def test_bench_rollout_quick_doyle(tmp_path):
         assert verdict in expected, f"{target}: {verdict}"
 
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+
+
+def test_bench_cartpole_quick(tmp_path):
+    bench = _load_bench("bench_cartpole")
+    out = tmp_path / "cartpole.json"
+    res = bench.main(["--quick", "--architectures", "yr", "fl", "bb_mlp", "--json", str(out)])
+    assert set(res["architectures"]) == {"yr", "fl", "bb_mlp"}
+    for path, value in _numbers(res["architectures"]):
+        assert math.isfinite(value) and value > 0, path
+    r = res["architectures"]["yr"]
+    s = res["settings"]
+    expected = (s["epochs"] * r["window_seconds"]
+                + (s["epochs"] // s["test_every"] + 1) * r["test_seconds"]) / 3600
+    assert math.isclose(r["run_hours"], expected, rel_tol=1e-12)
+    assert math.isclose(res["fig_13_hours"], 5 * res["architectures"]["bb_mlp"]["run_hours"])
+    assert json.loads(out.read_text())["architectures"].keys() == res["architectures"].keys()
