@@ -4,8 +4,9 @@
 Residual-LSTM, with the base controller and the time-varying LQG with known mass
 (dashed). (b) Running time-average of the test cost of the seed-2 models over 12
 training horizons. (c) Long-horizon (8 training horizons) test cost against the pole
-mass for the learned policies and the reference controllers of Sec. 4.5, all 150
-masses batched in one rollout.
+mass for Youla-γREN, Residual-LSTM and the four reference controllers of Sec. 4.5
+(the six that the figure plots; the spec's sweep also lists the three ablations,
+which no figure shows), all masses batched (in blocks of whole masses).
 
 The models are the shared cart-pole runs (:mod:`paper_figures.cartpole_runs`), trained
 or resumed here if needed.
@@ -44,7 +45,8 @@ def compute(scale: str, out_dir: Path) -> dict:
     curves = runs.test_curves(scale, ("yr", "fl"), out_dir)
     refs = runs.test_references(scale)
     long = runs.long_rollouts(scale, ("yr", "fl"), out_dir)
-    sweep = runs.mass_sweep(scale, out_dir=out_dir)
+    # the six plotted controllers; spec 6.2 lists three more (lr, nf, fr), not plotted
+    sweep = runs.mass_sweep(scale, tuple(SWEEP_STYLE), out_dir=out_dir)
     return {
         "test_epochs": curves["test_epochs"], "test_yr": curves["yr"], "test_fl": curves["fl"],
         "J_base": refs["J_base"], "J_opt": refs["J_opt"],
@@ -52,7 +54,7 @@ def compute(scale: str, out_dir: Path) -> dict:
         **{f"sweep_{k}": v for k, v in sweep.items()},
         "wall_seconds": np.array(time.perf_counter() - t0),
         "config": dict(scale=scale, **{k: v for k, v in s.items()},
-                       controllers=list(runs.SWEEP_CONTROLLERS)),
+                       controllers=list(SWEEP_STYLE)),
     }
 
 
