@@ -28,6 +28,7 @@ C   test_thm2_contracts_under_common_eta       Thm 2.1 with a common known input
 C   test_thm2_thm5_sf_gain_does_not_grow       Thm 2.1; Thm 5 ``thm:youla-decoupled``       2
 C   test_thm3_finite_gain_does_not_grow        Thm 3.1 ``thm:youla-finite-gain``            3
 C   test_example1_limits                       Ex 1 ``ex:counter-example-1``                8
+C   test_example1_limits_under_constant_eta    Ex 1 with its reference eta = 0.5, 2         8
 C   test_example1_incremental_vs_finite_gain   Ex 1 against Thm 3.1 (contrast)              3, 8
 L   test_thm1_lti_closed_loop_contracts        Thm 1.1 ``thm:youla-lti``                    1
 L   test_thm1_lti_contracts_under_common_eta   Thm 1.1 with a common known input eta        1
@@ -35,11 +36,13 @@ L   test_thm1_thm5_lti_gain_does_not_grow      Thm 1.1; Thm 5 ``thm:youla-decoup
 L   test_eta_to_z_is_the_base_loop             Thm 1.1, Prop 1: the eta part of the bound   1
 L   test_destabilising_q_gain_grows            contrast for the gain test                   1
 L   test_prop1_innovations_do_not_depend_on_q  Prop 1 ``prop:innov-system`` (its 3 cases)   1, 2, 8
+L   test_prop1_innovations_with_eta            Prop 1 with eta, T: (eta, d) -> ytilde       1, 2, 8
 L   test_prop1_contrast_coupled_innovations    Ex 1 ``ex:counter-example-1`` (contrast)     8
 D   test_lemma1_additive_disturbance           Lemma 1 ``lem:additive-d`` (proofs.tex)      --
 D   test_observer_error_bound                  eq. ``eqn:obsv-err-bound`` (A2, A3)          1, 8
 D   test_thm4_dtube_across_decades             Thm 4 ``thm:youla-disturbance-tube``; Def 5  8
                                                ``dfn:dtube``; eq. ``eqn:delta-x-bar``
+D   test_thm4_dtube_under_common_eta           Thm 4 with a common known input eta          8
 D   test_thm4_dtube_example1                   Thm 4 on Ex 1; Ex 1 (d != 0: no vanishing)   8
 D   test_cor1_no_uncertainty_contracts         Cor 1 ``cor:youla-cl``                       8
 === ========================================== ============================================ =====
@@ -47,12 +50,12 @@ D   test_cor1_no_uncertainty_contracts         Cor 1 ``cor:youla-cl``           
 Every property test also has a ``_slow`` twin (``-m slow``) that runs it on ten times
 as many random systems.
 
-The known input eta (main.tex eqn:system). Theorems 1, 2 and 5 are about the map
-(eta, d) -> z. The tests below exercise eta, on random plants whose eta (n_eta in
-{1, 2}) enters plant and observer (B_eta) and the base controller (K_eta); "Q(eta)"
-marks tests where, on part of the systems, the Youla parameter reads it too,
-Q = Q(eta, ytilde). Every other test keeps eta = 0 (d = (w, v) only), as the paper's
-experiments do.
+The known input eta (main.tex eqn:system). Theorems 1, 2, 4 and 5 are about the map
+(eta, d) -> z, Proposition 1 about T: (eta, d) -> ytilde. The tests below exercise eta,
+on random plants whose eta (n_eta in {1, 2}, E = 2 N(0, 1)) enters plant and observer
+(B_eta) and the base controller (K_eta); "Q(eta)" marks tests where, on part of the
+systems, the Youla parameter reads it too, Q = Q(eta, ytilde). Every other test keeps
+eta = 0 (d = (w, v) only), as the paper's experiments do.
 
 === ========================================== ==================================================
 mod test                                       eta
@@ -63,6 +66,13 @@ C   test_thm2_thm5_sf_gain_does_not_grow       the pair differs in eta, the atta
 L   test_thm1_lti_contracts_under_common_eta   common nonzero eta for both trajectories; Q(eta)
 L   test_thm1_thm5_lti_gain_does_not_grow      the pair differs in eta, the attack moves it; Q(eta)
 L   test_eta_to_z_is_the_base_loop             the pair differs in eta only (d common)
+L   test_prop1_innovations_with_eta            nonzero eta in the LTI, state-feedback and d = 0
+                                               settings, both Qs see it; Q(eta); LTI: the
+                                               innovations also equal those with eta = 0
+D   test_thm4_dtube_under_common_eta           common nonzero eta for both trajectories, the
+                                               same constants (eta cancels in the proof); Q(eta)
+C   test_example1_limits_under_constant_eta    Ex 1's reference u - eta, constant 0.5 and 2,
+                                               common to both initial conditions
 === ========================================== ==================================================
 
 The loop-level eta checks (E = 0 is bit for bit E = None and no eta matrices, the
@@ -70,7 +80,9 @@ window-loss gradient and input cotangents with eta, shape errors, the fused path
 refusing eta) are in ``test_closed_loop.py`` and ``test_fused.py``.
 
 The converse results (Theorem 6, Corollaries 2-3) and Proposition 2 are tested in
-``test_theory_converse.py``.
+``test_theory_converse.py``, the converse with eta in its ``*_with_eta`` tests: K(eta, y)
+reproduced by the Youla loop with Q = Q_K(eta, ytilde) to 1e-10 (LTI, full state,
+certainty equivalence), and the eta paths of Q_K's adjoint against central differences.
 """
 from __future__ import annotations
 
@@ -414,10 +426,11 @@ CYCLE_A = np.array([309.0, -45.0, -457.0]) / 49.0    # w = 2, from (x0, xhat0) =
 FIXED_B = (-13.0 / 9.0, -25.0 / 9.0)                 # w = 2, from (0, -1): (x, xhat)
 
 
-def _example1_distance(w: float, n_samples: int = 200) -> tuple[np.ndarray, np.ndarray]:
-    tr = example1.simulate(w, n_samples=n_samples)
+def _example1_distance(w: float, n_samples: int = 200, eta: float = 0.0
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    tr = example1.simulate(w, n_samples=n_samples, eta=eta)
     chi = np.concatenate([tr.x, tr.xhat], axis=1)                 # (T + 1, 2, 2)
-    return np.linalg.norm(chi[..., 0] - chi[..., 1], axis=-1), tr.x[:, 0, :]
+    return np.linalg.norm(chi[..., 0] - chi[..., 1], axis=-1), tr.x[:, 0, :], tr.xhat[:, 0, :]
 
 
 def test_example1_limits():
@@ -425,14 +438,51 @@ def test_example1_limits():
     period-3 cycle (309, -45, -457)/49 and the fixed point x = -13/9), so the distance
     does not decay (alpha_hat >= 0.999): not contracting. With w = 0 they converge
     (alpha_hat < 1, distance < 1e-9 after 200 steps)."""
-    dist2, x2 = _example1_distance(2.0)
+    dist2, x2, _ = _example1_distance(2.0)
     alpha2, _ = analysis.contraction_estimate(dist2)
     assert alpha2 >= 0.999 and dist2[-1] > 1.0, (alpha2, dist2[-1])
     assert any(np.allclose(x2[-3:, 0], np.roll(CYCLE_A, k), atol=1e-9) for k in range(3))
     assert abs(x2[-1, 1] - FIXED_B[0]) < 1e-9
-    dist0, _ = _example1_distance(0.0)
+    dist0, _, _ = _example1_distance(0.0)
     alpha0, _ = analysis.contraction_estimate(dist0)
     assert alpha0 < 1.0 and dist0[-1] < 1e-9, (alpha0, dist0[-1])
+
+
+def test_example1_limits_under_constant_eta():
+    """Ex 1 with its known reference, x+ = 0.5|x| + (u - eta) + w, xhat+ = 0.5|xhat| +
+    (u - eta), at the constants eta = 0.5 and eta = 2 (Fig 3 has eta = 0; the paper
+    states nothing for eta != 0): with w = 2 the two initial conditions of Fig 3 still
+    reach different limits, so the loop is not contracting at these inputs either. Both
+    limits move with eta, exactly: trajectory b's fixed point (x, xhat < 0, ytilde =
+    4/3, u = -25/6) solves 1.5 xhat = u - eta, so x = -13/9 - 2 eta/3 and
+    xhat = -25/9 - 2 eta/3; trajectory a's period-3 cycle keeps its sign pattern, on
+    which the loop is affine in eta, and moves to (309, -45, -457)/49 - eta (6, 10, 2)/7.
+    Each is matched to 1e-9 after 200 steps, the distance does not decay (alpha_hat >=
+    0.999, > 1 at the end). The eta option leaves Fig 3 alone: the loop with the eta
+    channel and eta = 0 gives Fig 3's trajectories bit for bit.
+
+    Not every eta does this: at eta = -1 and -1.5 Fig 3's two initial conditions reach
+    the same cycle, and at eta = 10 a 41 x 41 grid of initial conditions on [-10, 10]^2
+    finds one limit only, so this test makes no claim beyond the two constants it runs."""
+    for eta in (0.5, 2.0):
+        dist, x, xhat = _example1_distance(2.0, eta=eta)
+        alpha, _ = analysis.contraction_estimate(dist)
+        assert alpha >= 0.999 and dist[-1] > 1.0, (eta, alpha, dist[-1])
+        cycle = CYCLE_A - eta * np.array([6.0, 10.0, 2.0]) / 7.0
+        assert any(np.allclose(x[-3:, 0], np.roll(cycle, k), atol=1e-9, rtol=0)
+                   for k in range(3)), (eta, x[-3:, 0])
+        assert abs(x[-1, 1] - (FIXED_B[0] - 2 * eta / 3)) < 1e-9, (eta, x[-1, 1])
+        assert abs(xhat[-1, 1] - (FIXED_B[1] - 2 * eta / 3)) < 1e-9, (eta, xhat[-1, 1])
+    # eta = 0 through the eta channel is Fig 3 (which runs without one), bit for bit
+    fig3 = example1.simulate(2.0)
+    loop, policy, Q = example1.task(with_eta=True), POLICY, example1.youla_map()
+    state0 = dataclasses.replace(
+        closed_loop.initial_state(loop, policy, Q, fig3.x[0]), xhat=fig3.xhat[0])
+    W = np.full((example1.N_SAMPLES - 1, 1, 2), 2.0)
+    via_eta = closed_loop.simulate(loop, policy, Q, state0, W, np.zeros_like(W),
+                                   prepared=True, E=np.zeros_like(W))
+    np.testing.assert_array_equal(via_eta.x, fig3.x)
+    np.testing.assert_array_equal(via_eta.xhat, fig3.xhat)
 
 
 def test_example1_incremental_vs_finite_gain():

@@ -4,22 +4,28 @@ Theorem 6 (``thm:partial-converse``) with Corollaries 2-3 (``cor:partial-conv-sp
 ``cor:partial-conv-certainty-equivalence``) exercise :mod:`youla_ref.converse`;
 Proposition 2 (``prop:iqc``) runs on the cart-pole of spec Secs. 4.2-4.4.
 
-============================================== ============================== ===========
-test                                           paper result                   Table 1 row
-============================================== ============================== ===========
-test_thm6_lti_controller_reproduced            Thm 6 / Cor 3 with f linear,   1 (LTI, PO)
-                                               i.e. Thm 1.2 (converse)
-test_cor2_full_state_controller_reproduced     Cor 2 = Thm 2.2 (converse),    2 (NL, SF)
-                                               innovations eq. (state-
-                                               feedback-innovations)
-test_cor3_certainty_equivalence_reproduced     Cor 3, Thm 6                   8 (NL, PO)
-test_qk_contracting                            Thm 6: Q_K contracting         1 and 8
-test_qk_lipschitz                              Thm 6: Q_K Lipschitz           1 and 8
-test_qk_step_vjp_gradcheck                     (trainability of Q_K, R3)      --
-test_prop2_hinf_norm                           Prop 2 hypothesis, spec 4.4    8 (NL, PO)
-test_prop2_linear_small_gain                   Prop 2 / Rmk 2, LTI Qbar       8
-test_prop2_ren_closed_loop_contracting         Prop 2, REN Qbar               8
-============================================== ============================== ===========
+=================================================== ============================== ===========
+test                                                paper result                   Table 1 row
+=================================================== ============================== ===========
+test_thm6_lti_controller_reproduced                 Thm 6 / Cor 3 with f linear,   1 (LTI, PO)
+                                                    i.e. Thm 1.2 (converse)
+test_cor2_full_state_controller_reproduced          Cor 2 = Thm 2.2 (converse),    2 (NL, SF)
+                                                    innovations eq. (state-
+                                                    feedback-innovations)
+test_cor3_certainty_equivalence_reproduced          Cor 3, Thm 6                   8 (NL, PO)
+test_thm6_lti_controller_reproduced_with_eta        Thm 6 with K(eta, y),          1 (LTI, PO)
+                                                    Q_K(eta, ytilde)
+test_cor2_full_state_controller_reproduced_with_eta Cor 2 with eta                 2 (NL, SF)
+test_cor3_certainty_equivalence_reproduced_with_eta Cor 3 with eta (eq. observer-  8 (NL, PO)
+                                                    linear-innovations)
+test_qk_contracting                                 Thm 6: Q_K contracting         1 and 8
+test_qk_lipschitz                                   Thm 6: Q_K Lipschitz           1 and 8
+test_qk_step_vjp_gradcheck                          (trainability of Q_K, R3)      --
+test_qk_step_vjp_gradcheck_with_eta                 (the same, eta paths)          --
+test_prop2_hinf_norm                                Prop 2 hypothesis, spec 4.4    8 (NL, PO)
+test_prop2_linear_small_gain                        Prop 2 / Rmk 2, LTI Qbar       8
+test_prop2_ren_closed_loop_contracting              Prop 2, REN Qbar               8
+=================================================== ============================== ===========
 
 Table 1 rows (counted top to bottom, 8 in all): 1 = LTI partially observed
 (Sec. III-A, Wang++2022), 2 = nonlinear state feedback (Sec. III-B, this paper), 8 =
@@ -40,6 +46,14 @@ round-off grows (converse module docstring). H-infinity norms are
 ``analysis.hinf_peak`` (the cart-pole's W2 G_d with its peak frequency: a dense grid
 plus a bounded 1-D refinement; ``control.linfnorm`` needs slycot, which is not
 installed); Q_K's gains are measured with ``analysis.model_incremental_gain``.
+
+The known input eta (main.tex eqn:system; Theorem 6 is about K(eta, y) and
+Q_K : (eta, ytilde) -> utilde). The ``*_with_eta`` tests draw n_eta in {1, 2} (slow:
+{1, 2, 3}) and E = 2 N(0, 1): eta enters plant and observer (B_eta) and the base
+controller (K_eta), K reads it, Q_K copies the loop's eta terms
+(``converse.QK.for_task``) and runs as Q(eta, ytilde) (``Policy(eta_to_model=True)``).
+The other tests have no eta, and their random draws are those of the eta-free
+generators (the eta terms are drawn last).
 
 Initial conditions the converse construction requires (converse module docstring):
 Q_K's observer copy starts at the Youla loop's observer state (xhat'_0 = xhat_0, drawn
@@ -67,6 +81,7 @@ from youla_ref.systems import cartpole as cp
 U_TOL = 1e-10          # |u_Youla - u_K| <= U_TOL max(1, |u_K|)
 GRAD_TOL = 1e-6
 FAST = settings(max_examples=25, deadline=None)
+FAST_ETA = settings(max_examples=15, deadline=None)   # the eta twins of the FAST tests
 SLOW = settings(max_examples=200, deadline=None)
 
 seeds = st.integers(0, 2**31 - 1)
@@ -76,11 +91,27 @@ seeds = st.integers(0, 2**31 - 1)
 # Helpers
 # ---------------------------------------------------------------------------------
 
-def _youla_u(task, qk, x0, xhat0, q0, W, V):
-    """Control sequence of the Youla controller with Q = qk (closed_loop.simulate)."""
+def _youla_u(task, qk, x0, xhat0, q0, W, V, E=None):
+    """Trajectory of the Youla controller with Q = qk (closed_loop.simulate); a Q_K that
+    reads eta is wired in as Q(eta, ytilde) (Policy eta_to_model) and run with E."""
     B = x0.shape[-1]
     state0 = cl.LoopState(x=x0, xhat=xhat0, s2=np.zeros((0, B)), q=q0, s1=np.zeros((0, B)))
-    return cl.simulate(task, cl.Policy("youla"), qk, state0, W, V, prepared=True)
+    policy = cl.Policy("youla", eta_to_model=bool(qk.n_eta))
+    return cl.simulate(task, policy, qk, state0, W, V, prepared=True, E=E)
+
+
+def _direct(task, K, x0, phi0, W, V, E=None):
+    """K applied directly to the task's plant (with eta through E_p = task.eta_plant)."""
+    return converse.rollout_controller(task.plant, K, x0, phi0, W, V, E=E,
+                                       eta_plant=task.eta_plant)
+
+
+def _eta(rng, horizon, n_eta, B, scale=2.0):
+    """A known input sequence (T, n_eta, B), or None for n_eta = 0 (nothing drawn)."""
+    return scale * rng.standard_normal((horizon, n_eta, B)) if n_eta else None
+
+
+ETA_SIZES = st.integers(1, 2)
 
 
 def _u_error(u_youla, u_direct):
@@ -115,46 +146,64 @@ def _fit_rate(d: np.ndarray, floor: float, envelope: bool = True) -> float:
 # Theorem 6 / Corollaries 2-3: Q_K reproduces K
 # ---------------------------------------------------------------------------------
 
-def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon):
-    sysm = rs.converse_lti_system(np.random.default_rng(seed), nx, nu, ny, feedthrough=ky)
+def _check_lti_reproduced(seed, nx, nu, ny, ky, horizon, n_eta=0):
+    sysm = rs.converse_lti_system(np.random.default_rng(seed), nx, nu, ny, feedthrough=ky,
+                                  n_eta=n_eta)
     task, K = sysm.task, sysm.controller
     rng = np.random.default_rng(seed + 1)
-    qk = converse.QK(K, task.observer, task.base)
+    qk = converse.QK.for_task(K, task)               # copies E_o, E_b when there is eta
+    assert qk.n_eta == n_eta
     B = 3
     x0 = rng.standard_normal((nx, B))
     xhat0 = rng.standard_normal((nx, B))            # any value: the copy must match it
     phi0 = rng.standard_normal((K.n_phi, B))
     W = 0.3 * rng.standard_normal((horizon, nx, B))
     V = 0.3 * rng.standard_normal((horizon, ny, B))
-    direct = converse.rollout_controller(task.plant, K, x0, phi0, W, V)
-    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
+    E = _eta(rng, horizon, n_eta, B)                 # None (no draw) without eta
+    direct = _direct(task, K, x0, phi0, W, V, E)
+    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V, E)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     np.testing.assert_allclose(youla.x, direct.x, rtol=0,
                                atol=U_TOL * max(1, np.abs(direct.x).max()))
-    # Q_K's realisation (converse.linear_qk) is the same map as the model step.
-    R = rng.standard_normal((horizon, ny, B))
+    # Q_K's realisation (converse.linear_qk) is the same map as the model step
+    # (with eta its input is [ytilde; eta]).
+    R = rng.standard_normal((horizon, ny + n_eta, B))
     q0 = rng.standard_normal((qk.sizes[1], B))
     _, OUT = _qk_rollout(qk, q0, R)
-    lin = converse.linear_qk(sysm.K, task.observer, task.base)
+    lin = converse.linear_qk(sysm.K, task.observer, task.base, task.eta_observer,
+                             task.eta_base)
     s, OUT_lin = q0, []
     for t in range(horizon):
         s, r, _ = lin.step(s, R[t])
         OUT_lin.append(r)
     assert np.max(np.abs(OUT - np.array(OUT_lin))) <= 1e-10 * max(1, np.abs(OUT).max())
     # Q_K of the base controller itself (K = K_b, realised with its own observer copy)
-    # is the zero Youla parameter when both copies start equal.
+    # is the zero Youla parameter when both copies start equal. With eta, K_b reads it
+    # as the loop does: its observer adds E_o eta and its output E_b eta.
     A, Bm, C, L = task.observer.A, task.observer.B, task.observer.C, task.observer.L
     Kx, Ky = task.base.Kx, task.base.Ky
-    Kb_ss = blocks.LinearSS(A + Bm @ Kx - L @ C, L + Bm @ Ky, Kx, Ky)
-    qb = converse.QK(converse.linear_controller(Kb_ss), task.observer, task.base)
+    if n_eta:
+        Eo, Eb = task.eta_observer, task.eta_base
+        Kb_ss = blocks.LinearSS(A + Bm @ Kx - L @ C, np.hstack([L + Bm @ Ky, Eo + Bm @ Eb]),
+                                Kx, np.hstack([Ky, Eb]))
+    else:
+        Kb_ss = blocks.LinearSS(A + Bm @ Kx - L @ C, L + Bm @ Ky, Kx, Ky)
+    qb = converse.QK.for_task(converse.linear_controller(Kb_ss, n_eta), task)
     xh = rng.standard_normal((nx, B))
     _, OUT_b = _qk_rollout(qb, converse.initial_state(qb, xh, xh), R)
     assert np.max(np.abs(OUT_b)) <= 1e-10 * max(1, np.abs(R).max())
     # The initial condition is required: a wrong copy xhat'_0 changes u.
     wrong = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0 + 1.0, phi0),
-                     W, V)
+                     W, V, E)
     assert _u_error(wrong.u, direct.u) > 1e-6
+    if n_eta:
+        # ... and so are the copies of the loop's eta terms: a Q_K whose observer and
+        # base copies omit E_o eta and E_b eta (K itself still reads eta) does not.
+        no_copy = converse.QK(K, task.observer, task.base)
+        blind = _youla_u(task, no_copy, x0, xhat0,
+                         converse.initial_state(no_copy, xhat0, phi0), W, V, E)
+        assert _u_error(blind.u, direct.u) > 1e-6
     return err
 
 
@@ -180,10 +229,35 @@ def test_thm6_lti_controller_reproduced_slow(seed, nx, nu, ny, ky, horizon):
     _check_lti_reproduced(seed, nx, nu, ny, ky, horizon)
 
 
-def _check_full_state(seed, nx, nu, horizon):
-    s = rs.converse_state_feedback_system(np.random.default_rng(seed), nx, nu)
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), ny=st.integers(1, 2),
+       ky=st.booleans(), horizon=st.integers(20, 120), n_eta=ETA_SIZES)
+@FAST_ETA
+def test_thm6_lti_controller_reproduced_with_eta(seed, nx, nu, ny, ky, horizon, n_eta):
+    """Thm 6 with the known input: as :func:`test_thm6_lti_controller_reproduced`, with
+    eta (n_eta in {1, 2}, E = 2 N(0, 1)) entering plant and observer (B_eta) and the
+    base controller (K_eta), and K = K(eta, y) reading it (random B_Keta, D_Keta). Q_K
+    (eta, ytilde) -> utilde, run as Q(eta, ytilde) (Policy eta_to_model), gives K's u
+    and x to 1e-10; linear_qk with its eta columns equals the model step to 1e-10;
+    Q_K of K_b(eta, y) is zero; a Q_K without the copies of the loop's eta terms
+    (E_o eta in the observer, E_b eta in the base controller) gives a control error
+    > 1e-6."""
+    _check_lti_reproduced(seed, nx, nu, ny, ky, horizon, n_eta)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), ny=st.integers(1, 3),
+       ky=st.booleans(), horizon=st.integers(20, 400), n_eta=st.integers(1, 3))
+@SLOW
+def test_thm6_lti_controller_reproduced_with_eta_slow(seed, nx, nu, ny, ky, horizon, n_eta):
+    """Slow variant of :func:`test_thm6_lti_controller_reproduced_with_eta`."""
+    _check_lti_reproduced(seed, nx, nu, ny, ky, horizon, n_eta)
+
+
+def _check_full_state(seed, nx, nu, horizon, n_eta=0):
+    s = rs.converse_state_feedback_system(np.random.default_rng(seed), nx, nu, n_eta=n_eta)
     task, K = s.task, s.controller
-    qk = converse.QK(K, task.observer, task.base)
+    qk = converse.QK.for_task(K, task)
+    assert qk.n_eta == K.n_eta == n_eta
     rng = np.random.default_rng(seed + 1)
     B = 3
     x0 = rng.standard_normal((nx, B))
@@ -191,9 +265,10 @@ def _check_full_state(seed, nx, nu, horizon):
     phi0 = rng.standard_normal((K.n_phi, B))
     W = 0.1 * rng.standard_normal((horizon, nx, B))
     V = np.zeros((horizon, nx, B))                   # y = x exactly
-    direct = converse.rollout_controller(task.plant, K, x0, phi0, W, V)
+    E = _eta(rng, horizon, n_eta, B)
+    direct = _direct(task, K, x0, phi0, W, V, E)
     assert np.all(np.isfinite(direct.u))
-    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
+    youla = _youla_u(task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V, E)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     # innovations are ytilde_t = w_{t-1} (eq. state-feedback-innovations), w_{-1} = x_0
@@ -220,9 +295,32 @@ def test_cor2_full_state_controller_reproduced_slow(seed, nx, nu, horizon):
     _check_full_state(seed, nx, nu, horizon)
 
 
-def _check_cor3(seed, nx, nu, ny, horizon, eps):
-    s = rs.converse_certainty_equivalence_system(np.random.default_rng(seed), nx, nu, ny, eps)
-    qk = converse.QK(s.controller, s.task.observer, s.task.base)
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), horizon=st.integers(20, 120),
+       n_eta=ETA_SIZES)
+@FAST_ETA
+def test_cor2_full_state_controller_reproduced_with_eta(seed, nx, nu, horizon, n_eta):
+    """Cor 2 with the known input: eta (E = 2 N(0, 1)) into plant and predictor
+    (xhat+ = f(y) + B u + B_eta eta, the paper's f(y, eta, u)), the static base
+    k(eta, y) = -K y + K_eta eta, and a dynamic nonlinear K(eta, y) that reads eta
+    linearly and inside its tanh: Q_K (eta, ytilde) -> utilde reproduces K's u to 1e-10,
+    and the innovations are still w_{t-1} (to 1e-10)."""
+    _check_full_state(seed, nx, nu, horizon, n_eta)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), horizon=st.integers(20, 400),
+       n_eta=st.integers(1, 3))
+@SLOW
+def test_cor2_full_state_controller_reproduced_with_eta_slow(seed, nx, nu, horizon, n_eta):
+    """Slow variant of :func:`test_cor2_full_state_controller_reproduced_with_eta`."""
+    _check_full_state(seed, nx, nu, horizon, n_eta)
+
+
+def _check_cor3(seed, nx, nu, ny, horizon, eps, n_eta=0):
+    s = rs.converse_certainty_equivalence_system(np.random.default_rng(seed), nx, nu, ny, eps,
+                                                 n_eta=n_eta)
+    qk = converse.QK.for_task(s.controller, s.task)
+    assert qk.n_eta == s.controller.n_eta == n_eta
     rng = np.random.default_rng(seed + 1)
     B = 3
     x0 = rng.standard_normal((nx, B))
@@ -230,9 +328,10 @@ def _check_cor3(seed, nx, nu, ny, horizon, eps):
     phi0 = rng.standard_normal((nx, B))
     W = 0.3 * rng.standard_normal((horizon, nx, B))
     V = 0.3 * rng.standard_normal((horizon, ny, B))
-    direct = converse.rollout_controller(s.task.plant, s.controller, x0, phi0, W, V)
+    E = _eta(rng, horizon, n_eta, B)
+    direct = _direct(s.task, s.controller, x0, phi0, W, V, E)
     assert np.all(np.isfinite(direct.u))
-    youla = _youla_u(s.task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V)
+    youla = _youla_u(s.task, qk, x0, xhat0, converse.initial_state(qk, xhat0, phi0), W, V, E)
     err = _u_error(youla.u, direct.u)
     assert err <= U_TOL, err
     return err
@@ -257,6 +356,36 @@ def test_cor3_certainty_equivalence_reproduced(seed, nx, nu, ny, horizon, eps):
 def test_cor3_certainty_equivalence_reproduced_slow(seed, nx, nu, ny, horizon, eps):
     """Slow variant of :func:`test_cor3_certainty_equivalence_reproduced`."""
     _check_cor3(seed, nx, nu, ny, horizon, eps)
+
+
+@given(seed=seeds, nx=st.integers(1, 4), nu=st.integers(1, 2), ny=st.integers(1, 2),
+       horizon=st.integers(20, 120), eps=st.sampled_from([0.1, 0.5, 1.0]), n_eta=ETA_SIZES)
+@FAST_ETA
+def test_cor3_certainty_equivalence_reproduced_with_eta(seed, nx, nu, ny, horizon, eps,
+                                                        n_eta):
+    """Cor 3 with the known input, eq. observer-linear-innovations with eta: plant and
+    both observers (the loop's and K's own) x+ = f(x) + B u + B_eta eta (+ L ytilde),
+    base u = -K_b xhat + K_eta eta, K's u = k(xhat_K) + K_Keta eta; E = 2 N(0, 1):
+    the Youla loop with Q_K(eta, ytilde) gives K's u to 1e-10."""
+    _check_cor3(seed, nx, nu, ny, horizon, eps, n_eta)
+
+
+@pytest.mark.slow
+@given(seed=seeds, nx=st.integers(1, 6), nu=st.integers(1, 3), ny=st.integers(1, 3),
+       horizon=st.integers(20, 400), eps=st.sampled_from([0.1, 0.5, 1.0]),
+       n_eta=st.integers(1, 3))
+@SLOW
+def test_cor3_certainty_equivalence_reproduced_with_eta_slow(seed, nx, nu, ny, horizon, eps,
+                                                             n_eta):
+    """Slow variant of :func:`test_cor3_certainty_equivalence_reproduced_with_eta`.
+
+    Unlike the eta-free slow twin it leaves out eps = 2: there K's nonlinearity is large
+    enough that the plant-K loop is not contracting on some draws (Cor 3's hypothesis
+    fails), and the round-off difference between K run directly and the Youla loop
+    grows with it. That is not eta's doing: at T = 400 it exceeded 1e-10 on 1 of 400
+    eta-free eps = 2 systems (1.4e-8) and on 0 of 400 with eta; with eps <= 1 the worst
+    of 2400 (with and without eta) was 3.9e-13."""
+    _check_cor3(seed, nx, nu, ny, horizon, eps, n_eta)
 
 
 # ---------------------------------------------------------------------------------
@@ -419,6 +548,88 @@ def test_qk_step_vjp_gradcheck(seed, nx, nu, ny):
 def test_qk_step_vjp_gradcheck_slow(seed, nx, nu, ny):
     """Slow variant of :func:`test_qk_step_vjp_gradcheck`."""
     _check_gradcheck(seed, nx, nu, ny)
+
+
+def _converse_with_eta(kind, seed, nx, nu, ny, n_eta):
+    """A ConverseSystem with eta of each family: (system, ny of its measurement)."""
+    rng = np.random.default_rng(seed)
+    if kind == "lti":
+        return rs.converse_lti_system(rng, nx, nu, ny, feedthrough=True, n_eta=n_eta), ny
+    if kind == "ce":
+        return rs.converse_certainty_equivalence_system(rng, nx, nu, ny, eps=0.5,
+                                                        n_eta=n_eta), ny
+    return rs.converse_state_feedback_system(rng, nx, nu, n_eta=n_eta), nx
+
+
+def _check_gradcheck_eta(kind, seed, nx, nu, ny, n_eta):
+    s, ny = _converse_with_eta(kind, seed, nx, nu, ny, n_eta)
+    qk = converse.QK.for_task(s.controller, s.task)
+    rng = np.random.default_rng(seed + 4)
+    B = 2
+    n_in, nq, _ = qk.sizes
+    assert n_in == ny + n_eta
+    # Q_K's step, entrywise over (q, r = [ytilde; eta]): K's eta VJPs, the E_o and E_b
+    # copies, and the split of r's cotangent
+    q, r = rng.standard_normal((nq, B)), rng.standard_normal((n_in, B))
+    q_next_bar, out_bar = rng.standard_normal((nq, B)), rng.standard_normal((nu, B))
+    _, _, cache = models.step(qk, q, r)
+    q_bar, r_bar, _ = models.step_vjp_signals(cache, q_next_bar, out_bar)
+
+    def loss(z):
+        qn, o, _ = models.step(qk, z["q"], z["r"])
+        return float(np.sum(qn * q_next_bar) + np.sum(o * out_bar))
+
+    err_step = gradcheck.entrywise_error(loss, {"q": q_bar, "r": r_bar}, {"q": q, "r": r})
+    assert err_step < GRAD_TOL, err_step
+    # The loop with Q = Q_K(eta, ytilde): closed_loop.rollout_inputs_vjp (W, V, E and the
+    # initial state) against a directional central difference, and eta's cotangent alone.
+    task, policy, horizon = s.task, cl.Policy("youla", eta_to_model=True), 15
+    W = 0.1 * rng.standard_normal((horizon, nx, B))
+    V = 0.1 * rng.standard_normal((horizon, ny, B))
+    E = rng.standard_normal((horizon, n_eta, B))
+    state0 = cl.LoopState(x=rng.standard_normal((nx, B)), xhat=rng.standard_normal((nx, B)),
+                          s2=np.zeros((0, B)), q=rng.standard_normal((nq, B)),
+                          s1=np.zeros((0, B)))
+    G, _, c = cl.rollout(task, policy, qk, state0, W, V, E=E)
+    G_bar = rng.standard_normal(G.shape)
+    bars = cl.rollout_inputs_vjp(G_bar, c)
+
+    def J(z):
+        return float(np.sum(G_bar * cl.rollout(task, policy, qk, z["s0"], z["W"], z["V"],
+                                               E=z["E"])[0]))
+
+    inputs = {"s0": state0, "W": W, "V": V, "E": E}
+    claimed = {"s0": bars.state0_bar, "W": bars.W_bar, "V": bars.V_bar, "E": bars.E_bar}
+    err_loop, _, _ = gradcheck.directional_error(J, claimed, inputs, rng, h=1e-6)
+    assert err_loop < GRAD_TOL, err_loop
+    err_eta, _, _ = gradcheck.directional_error(lambda e: J({**inputs, "E": e}), bars.E_bar,
+                                                E, rng, h=1e-6)
+    assert err_eta < GRAD_TOL, err_eta
+    return max(err_step, err_loop, err_eta)
+
+
+@pytest.mark.parametrize("kind", ["lti", "ce", "sf"])
+@given(seed=seeds, nx=st.integers(1, 3), nu=st.integers(1, 2), ny=st.integers(1, 2),
+       n_eta=ETA_SIZES)
+@settings(max_examples=5, deadline=None)
+def test_qk_step_vjp_gradcheck_with_eta(kind, seed, nx, nu, ny, n_eta):
+    """The eta paths of Q_K's adjoint, for the three families of K (LTI K(eta, y),
+    certainty equivalence with k(xhat_K) + K_Keta eta and E_K eta in K's observer, the
+    full-state K with eta inside its tanh): Q_K's step VJP entrywise over
+    (q, [ytilde; eta]), and closed_loop.rollout_inputs_vjp of the loop with
+    Q = Q_K(eta, ytilde) directionally over (x0, xhat0, q0, W, V, E) and over E alone,
+    against central differences, rel err < 1e-6."""
+    _check_gradcheck_eta(kind, seed, nx, nu, ny, n_eta)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["lti", "ce", "sf"])
+@given(seed=seeds, nx=st.integers(1, 5), nu=st.integers(1, 3), ny=st.integers(1, 3),
+       n_eta=st.integers(1, 3))
+@settings(max_examples=40, deadline=None)
+def test_qk_step_vjp_gradcheck_with_eta_slow(kind, seed, nx, nu, ny, n_eta):
+    """Slow variant of :func:`test_qk_step_vjp_gradcheck_with_eta`."""
+    _check_gradcheck_eta(kind, seed, nx, nu, ny, n_eta)
 
 
 # ---------------------------------------------------------------------------------

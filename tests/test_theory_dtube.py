@@ -11,6 +11,7 @@ test_lemma1_additive_disturbance           Lemma 1 ``lem:additive-d`` (proofs.te
 test_observer_error_bound                  eq. ``eqn:obsv-err-bound`` (A2, A3)         1, 8
 test_thm4_dtube_across_decades             Thm 4 ``thm:youla-disturbance-tube``,       8
                                            Def 5 ``dfn:dtube``, eq. eqn:delta-x-bar
+test_thm4_dtube_under_common_eta           Thm 4 with a common known input eta         8
 test_thm4_dtube_example1                   Thm 4 on Ex 1 ``ex:counter-example-1``      8
 test_cor1_no_uncertainty_contracts         Cor 1 ``cor:youla-cl``                      8
 ========================================== =========================================== ===
@@ -46,6 +47,7 @@ FAST, SLOW = 30, 300
 SIZES = st.tuples(st.integers(1, 4), st.integers(1, 2), st.integers(1, 3),   # nx, nu, ny
                   st.integers(1, 4), st.integers(1, 6))                       # REN nx, nv
 SCALES = np.array([0.0, 1e-3, 1e-2, 1e-1, 1.0])      # ||d|| over three decades, and 0
+ETA = st.tuples(st.integers(1, 2), st.booleans())    # n_eta, eta into Q
 
 
 def _state(task, m, rng, batch: int, scale: float = 1.0) -> closed_loop.LoopState:
@@ -161,24 +163,38 @@ def _paper_chi_distance(rec_a, rec_b) -> np.ndarray:
     return np.sqrt(np.sum(dbar ** 2, axis=1) + np.sum(dtil ** 2, axis=1))
 
 
-def _thm4(worst: Worst, horizon: int = 300):
-    @given(sizes=SIZES, seed=SEEDS, kind=KINDS, family=st.sampled_from(["lqg", "stable"]))
-    def prop(sizes, seed, kind, family):
+def _thm4(worst: Worst, horizon: int = 300, with_eta: bool = False):
+    # without eta the d-only property (the task has no eta matrices, E = None)
+    eta_draws = ETA if with_eta else st.just((0, False))
+
+    @given(sizes=SIZES, seed=SEEDS, kind=KINDS, family=st.sampled_from(["lqg", "stable"]),
+           eta=eta_draws)
+    def prop(sizes, seed, kind, family, eta):
         nx, nu, ny, nq, nv = sizes
+        n_eta, eta_to_q = eta
+        n_in = ny + (n_eta if eta_to_q else 0)          # Q = Q(eta, ytilde) reads [ytilde; eta]
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
         rng = np.random.default_rng(seed)
         if family == "lqg":
             # LQG-designed base loop and observer, weak nonlinearity, moderate Q
-            po = rs.partially_observed_system(rng, nx, nu, ny)
-            p = rs.random_ren(rng, kind, ny, nu, nq, nv, gamma=2.0,
+            po = rs.partially_observed_system(rng, nx, nu, ny, n_eta=n_eta)
+            p = rs.random_ren(rng, kind, n_in, nu, nq, nv, gamma=2.0,
                               alpha_bar=rng.uniform(0.5, 0.95))
             offset, state_scale, jitter = 0.0, 1.0, 1.0
         else:
             # Example 1's structure: strong nonlinearity, high-gain ReLU Q, biased d
-            po = rs.stable_partially_observed_system(rng, nx, nu, ny)
-            p = rs.random_ren(rng, kind, ny, nu, nq, nv, gamma=30.0, perturb=1.0,
+            po = rs.stable_partially_observed_system(rng, nx, nu, ny, n_eta=n_eta)
+            p = rs.random_ren(rng, kind, n_in, nu, nq, nv, gamma=30.0, perturb=1.0,
                               alpha_bar=rng.uniform(0.5, 0.95), activation="relu")
             offset, state_scale, jitter = 2.0, 5.0, 0.1
         qb = analysis.ren_bounds(p)
+        # The same constants with eta (proofs.tex, proof of Thm 4): both trajectories see
+        # the same eta. It enters x+ and xhat+ through the same B_eta, so it cancels from
+        # xtilde and from the observer-error bound (eqn:obs-x-t); G_Kb o Q is contracting
+        # under any common (eta, d, ytilde) with the same (alpha_c, beta_c) (eta is
+        # additive, the REN certificate holds for any common input); and its Lipschitz
+        # bound in ytilde with eta common, gamma~_c, uses Q's bounds in its whole input
+        # [ytilde; eta], which bound the ytilde part. So nothing in c depends on eta.
         c = po.dtube_constants(qb)
         m = models.prepare(p)[0]
         B = SCALES.size                                   # one pair per disturbance scale
@@ -187,7 +203,11 @@ def _thm4(worst: Worst, horizon: int = 300):
             + jitter * rng.standard_normal((horizon, nx, 1))
         V0 = jitter * rng.standard_normal((horizon, ny, 1))
         W, V = W0 * SCALES, V0 * SCALES                   # d = s d0, same for a and b
-        rec_a, rec_b = analysis.record_pair(po.task, POLICY, m, sa, sb, W, V, prepared=True)
+        # a common known input, the same at every disturbance scale (None: no draw)
+        E = None if not n_eta else np.repeat(2.0 * rng.standard_normal((horizon, n_eta, 1)),
+                                             B, axis=-1)
+        rec_a, rec_b = analysis.record_pair(po.task, policy, m, sa, sb, W, V, prepared=True,
+                                            E=E)
         dist = _paper_chi_distance(rec_a, rec_b)                             # (T + 1, B)
         xt0 = (np.linalg.norm(sa.x - sa.xhat, axis=0) + np.linalg.norm(sb.x - sb.xhat, axis=0))
         kappa1 = c.kappa_bar * np.linalg.norm(rec_a.chi[0] - rec_b.chi[0], axis=0) \
@@ -220,7 +240,13 @@ def _thm4(worst: Worst, horizon: int = 300):
                   tube_constant=float(np.max(tail / d_inf)) / c.gamma1,
                   tube_radius_at_s1=float(tail[-1]),
                   vanishing_at_T=r_vanish, decay_at_T=dist[-1, 0] / dist[0, 0])
+        if with_eta:
+            worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
+
+
+def _thm4_eta(worst: Worst):
+    return _thm4(worst, with_eta=True)
 
 
 def test_thm4_dtube_across_decades(record_property):
@@ -236,6 +262,23 @@ def test_thm4_dtube_across_decades(record_property):
 @pytest.mark.slow
 def test_thm4_dtube_across_decades_slow(record_property):
     _run(record_property, _thm4, SLOW, "thm4")
+
+
+def test_thm4_dtube_under_common_eta(record_property):
+    """Thm 4 with the known input (Def 5: the pair has the same (eta, d)): as
+    :func:`test_thm4_dtube_across_decades` with a nonzero common eta (n_eta in {1, 2},
+    E = 2 N(0, 1), the same at every scale) entering plant, observer and base
+    controller, and Q = Q(eta, ytilde) on part of the systems. The d-tube bound holds
+    with the same computed constants (eta cancels from every difference the proof
+    bounds; see the comment in ``_thm4``), the distance vanishes at the certified rate
+    for d = 0 whatever eta is, and the proof step eqn:delta-x-bar holds."""
+    w = _run(record_property, _thm4_eta, FAST, "thm4_eta")
+    assert set(w.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, w.counts
+
+
+@pytest.mark.slow
+def test_thm4_dtube_under_common_eta_slow(record_property):
+    _run(record_property, _thm4_eta, SLOW, "thm4_eta")
 
 
 def test_thm4_dtube_example1():

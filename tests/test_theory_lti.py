@@ -19,6 +19,8 @@ test_eta_to_z_is_the_base_loop                Thm 1.1 / Prop 1: the eta      1
 test_destabilising_q_gain_grows               (contrast for the gain test)   1
 test_prop1_innovations_do_not_depend_on_q     Prop 1 ``prop:innov-system``   1, 2, 8
                                               (LTI, state feedback, Cor 1)
+test_prop1_innovations_with_eta               Prop 1 with eta (T: (eta, d)   1, 2, 8
+                                              -> ytilde; Q(eta, ytilde))
 test_prop1_contrast_coupled_innovations       Ex 1 ``ex:counter-example-1``  8
 ============================================= ============================== ===========
 
@@ -308,40 +310,63 @@ def _rel(a, b, *scales):
     return float(np.max(np.abs(a - b))) / (1e-12 * scale)
 
 
-def _prop1(worst: Worst, horizon: int = 60):
-    @given(sizes=LTI_SIZES, seed=SEEDS)
-    def prop(sizes, seed):
+def _prop1(worst: Worst, horizon: int = 60, with_eta: bool = False):
+    # without eta the d-only property (the tasks have no eta matrices, E = None)
+    eta_draws = ETA if with_eta else st.just((0, False))
+
+    @given(sizes=LTI_SIZES, seed=SEEDS, eta=eta_draws)
+    def prop(sizes, seed, eta):
         nx, nu, ny, nq, nv = sizes
+        n_eta, eta_to_q = eta
+        policy = closed_loop.Policy("youla", eta_to_model=eta_to_q)
+        n_q_eta = n_eta if eta_to_q else 0           # Q = Q(eta, ytilde) reads eta too
         rng = np.random.default_rng(seed)
 
+        def innovations(task, Qs, x0, xhat0, W, V, E):
+            return [analysis.record(task, policy, Q, _with_xhat(task, Q, x0, xhat0), W, V,
+                                    E=E) for Q in Qs]
+
         # LTI (Thm 1 setting): ytilde = C xtilde + v with xtilde+ = (A - LC) xtilde + w - L v
-        lti = rs.lti_system(rng, nx, nu, ny)
+        # (eta enters x and xhat through the same B_eta, so it cancels from xtilde)
+        lti = rs.lti_system(rng, nx, nu, ny, n_eta=n_eta)
         x0, xhat0 = rng.standard_normal((2, nx, 2))
         W, V = _noise(lti.task, rng, horizon, 2)
-        rec = [analysis.record(lti.task, POLICY, Q, _with_xhat(lti.task, Q, x0, xhat0), W, V)
-               for Q in _two_qs(rng, ny, nu, nq, nv)]
+        E = _eta(rng, horizon, n_eta, 2)                 # None (no draw) without eta
+        Qs = _two_qs(rng, ny + n_q_eta, nu, nq, nv)
+        rec = innovations(lti.task, Qs, x0, xhat0, W, V, E)
         r_lti = _rel(rec[0].ytilde, rec[1].ytilde, rec[0].x, rec[1].x)
         assert np.max(np.abs(rec[0].u - rec[1].u)) > 1e-6      # the Qs do act differently
+        if with_eta:
+            # here T does not even read eta: with eta = 0 (same noise, initial state and
+            # Q) the innovations are the same sequence, though u and x are not
+            zero = innovations(lti.task, Qs[:1], x0, xhat0, W, V, np.zeros_like(E))[0]
+            assert np.max(np.abs(zero.u - rec[0].u)) > 1e-6
+            r_lti = max(r_lti, _rel(rec[0].ytilde, zero.ytilde, rec[0].x, zero.x))
 
         # state feedback (Thm 2 setting): ytilde_t = w_{t-1}, ytilde_0 = x_0 (xhat_0 = 0)
-        sf = rs.state_feedback_system(rng, nx, nu)
+        sf = rs.state_feedback_system(rng, nx, nu, n_eta=n_eta)
         W, _ = _noise(sf.task, rng, horizon, 2)
         V = np.zeros((horizon, nx, 2))
-        rec = [analysis.record(sf.task, POLICY, Q, _with_xhat(sf.task, Q, x0, 0 * x0), W, V)
-               for Q in _two_qs(rng, nx, nu, nq, nv)]
+        E = _eta(rng, horizon, n_eta, 2)
+        rec = innovations(sf.task, _two_qs(rng, nx + n_q_eta, nu, nq, nv), x0, 0 * x0, W, V,
+                          E)
+        assert np.max(np.abs(rec[0].u - rec[1].u)) > 1e-6
         r_sf = max(_rel(rec[0].ytilde, rec[1].ytilde, rec[0].x, rec[1].x),
                    _rel(rec[0].ytilde[1:], W[:-1], rec[0].x),
                    _rel(rec[0].ytilde[0], x0, x0))
 
         # no uncertainty (Cor 1 setting): d = 0, xhat_0 = x_0 gives ytilde = 0
-        po = rs.partially_observed_system(rng, nx, nu, ny)
+        po = rs.partially_observed_system(rng, nx, nu, ny, n_eta=n_eta)
         W, V = np.zeros((horizon, nx, 2)), np.zeros((horizon, ny, 2))
-        rec = [analysis.record(po.task, POLICY, Q, _with_xhat(po.task, Q, x0, x0), W, V)
-               for Q in _two_qs(rng, ny, nu, nq, nv)]
+        E = _eta(rng, horizon, n_eta, 2)
+        rec = innovations(po.task, _two_qs(rng, ny + n_q_eta, nu, nq, nv), x0, x0, W, V,
+                          E)
         r_po = max(_rel(r.ytilde, 0.0, r.x) for r in rec)
 
         assert max(r_lti, r_sf, r_po) <= 1.0, (r_lti, r_sf, r_po)
         worst.add(lti=r_lti, state_feedback=r_sf, no_uncertainty=r_po)
+        if with_eta:
+            worst.tally("with_Q_of_eta" if eta_to_q else "with_Q_of_ytilde")
     return prop
 
 
@@ -357,6 +382,27 @@ def test_prop1_innovations_do_not_depend_on_q(record_property):
 @pytest.mark.slow
 def test_prop1_innovations_do_not_depend_on_q_slow(record_property):
     _run(record_property, _prop1, SLOW, "prop1")
+
+
+def _prop1_eta(worst: Worst):
+    return _prop1(worst, with_eta=True)
+
+
+def test_prop1_innovations_with_eta(record_property):
+    """Prop 1 with the known input, T: (eta, d) -> ytilde: as
+    :func:`test_prop1_innovations_do_not_depend_on_q` with a nonzero eta (n_eta in
+    {1, 2}, E = 2 N(0, 1)) in plant, observer and base controller of all three settings,
+    and on part of the systems two Qs that read it, Q(eta, ytilde): the innovation
+    sequences of the two Qs agree to 1e-12 (relative to the state size), ytilde_t =
+    w_{t-1} with state feedback, ytilde = 0 without uncertainty; in the LTI case they
+    also equal those of the same loop with eta = 0 (eta cancels from xtilde)."""
+    worst = _run(record_property, _prop1_eta, FAST, "prop1_eta")
+    assert set(worst.counts) == {"with_Q_of_eta", "with_Q_of_ytilde"}, worst.counts
+
+
+@pytest.mark.slow
+def test_prop1_innovations_with_eta_slow(record_property):
+    _run(record_property, _prop1_eta, SLOW, "prop1_eta")
 
 
 def test_prop1_contrast_coupled_innovations():

@@ -4,30 +4,41 @@ Implements the construction in the proof of Theorem 6 (``thm:partial-converse``,
 proofs.tex, Sec. "Proof of Theorem 6 & Associated Corollaries"; Fig. 5 of main.tex,
 ``fig:youla-parameter``). Given a controller K (eq. ``eqn:generic-ctrl``), the observer
 O (eq. ``eqn:observer``) and the base controller K_b (eq. ``eqn:base-controller``), the
-Youla parameter Q_K : ytilde -> utilde is the feedback interconnection of a *copy* of
-the observer with K (red in Fig. 5), in series/parallel with a copy of K_b (green),
-with utilde = u - uhat. Run as the Youla parameter of the Youla controller (eq.
-``eqn:youla-ctrl``), it makes that controller produce exactly K's control signal.
+Youla parameter Q_K : (eta, ytilde) -> utilde is the feedback interconnection of a
+*copy* of the observer with K (red in Fig. 5), in series/parallel with a copy of K_b
+(green), with utilde = u - uhat. Run as the Youla parameter of the Youla controller
+(eq. ``eqn:youla-ctrl``), it makes that controller produce exactly K's control signal.
 
-The construction, as the proof writes it (known inputs eta dropped, see below)::
+The construction, as the proof writes it (proofs.tex; eta is the known input)::
 
     y'_t          = h(xhat'_t) + ytilde_t                  measurement, rebuilt from ytilde
-    u_t           = h_K(phi_t, y'_t)                       K's control
-    uhat'_t       = k(s'_t, y'_t)                          the base controller's copy
+    u_t           = h_K(phi_t, eta_t, y'_t)                K's control
+    uhat'_t       = k(s'_t, eta_t, y'_t)                   the base controller's copy
     utilde_t      = u_t - uhat'_t                          Q_K's output
-    xhat'_{t+1}   = f_o(xhat'_t, u_t, y'_t)                observer copy, driven by K's u
-    s'_{t+1}      = f_b(s'_t, u_t, y'_t)                   base-controller copy
-    phi_{t+1}     = f_K(phi_t, y'_t)                       K's own state
+    xhat'_{t+1}   = f_o(xhat'_t, eta_t, u_t, y'_t)         observer copy, driven by K's u
+    s'_{t+1}      = f_b(s'_t, eta_t, u_t, y'_t)            base-controller copy
+    phi_{t+1}     = f_K(phi_t, eta_t, y'_t)                K's own state
 
 In this library the base controller reads the observer, u_b = Kx xhat + Ky y
 (:class:`blocks.BaseController`): its state s *is* the observer state, f_b = f_o and
 k(s, y) = Kx s + Ky y. The two copies s' and xhat' therefore obey the same recursion
 from the same initial value and are stored once, so Q_K's state is q = [xhat'; phi].
 
+**Known inputs eta.** The closed loop of :mod:`youla_ref.closed_loop` lets eta enter
+additively, xhat+ = f_o(xhat, y, u) + E_o eta and u_b = Kx xhat + Ky y + E_b eta (the
+task's ``eta_observer`` and ``eta_base``). Q_K copies exactly those terms (its fields
+``eta_observer``, ``eta_base``; :meth:`QK.for_task` takes them from a task), and K may
+read eta in any way it likes (``Controller.n_eta`` > 0: f_K(phi, y, eta),
+h_K(phi, y, eta); eta comes last, as in :func:`closed_loop.step`). Q_K then reads
+[ytilde; eta], so it runs under ``Policy("youla", eta_to_model=True)``: the Youla
+parameter Q_K(eta, ytilde) of main.tex eq. ``eqn:youla-param``. Without any of these
+(the default) Q_K reads ytilde alone, exactly as before.
+
 **Why the control is unchanged (the proof's last paragraph).** In the Youla loop the
 observer runs xhat_{t+1} = f_o(xhat_t, u_t, y_t) with ytilde_t = y_t - h(xhat_t). If
 xhat'_0 = xhat_0, then by induction xhat'_t = xhat_t, hence y'_t = y_t and
-u^Youla_t = Kx xhat_t + Ky y_t + utilde_t = h_K(phi_t, y_t): exactly K's control. So
+u^Youla_t = Kx xhat_t + Ky y_t + E_b eta_t + utilde_t = h_K(phi_t, y_t, eta_t): exactly
+K's control (the base controller's eta term cancels against its copy's). So
 the construction requires two initial conditions: **the observer copy starts at the
 Youla controller's observer state (xhat'_0 = xhat_0), and K's copy at the state K
 itself would start from (phi_0)**. The plant's x_0 and the noise are arbitrary.
@@ -35,13 +46,18 @@ itself would start from (phi_0)**. The plant's x_0 and the noise are arbitrary.
 **A mismatched copy, and round-off.** Let e_t = xhat_t - xhat'_t. The innovation terms
 cancel exactly (y' - h(xhat') = ytilde = y - h(xhat)), and the loop applies
 u = h_K(phi, y') + k(xhat, y) - k(xhat', y'), so e evolves by the noise-free observer
-model under the *base* feedback; for an LTI observer e_{t+1} = (A + B (Kx + Ky C)) e_t.
-So with xhat'_0 != xhat_0 the controls differ from K's by a transient that decays when
-the base controller stabilises the model (assumption A1) and K stabilises the plant.
+model under the *base* feedback; for an LTI observer e_{t+1} = (A + B (Kx + Ky C)) e_t
+(eta does not enter it: E_o eta is added to both observers and E_b eta to both base
+controllers, so it cancels from e and from the applied u). So with xhat'_0 != xhat_0
+the controls differ from K's by a transient that decays when the base controller
+stabilises the model (assumption A1) and K stabilises the plant.
 The same recursion carries floating-point round-off: the identity holds to round-off
 over long horizons under A1, while with a base feedback that does not stabilise the
 model (e.g. a random Ky, or a strongly expansive nonlinear f) it holds algebraically
-but round-off grows like that unstable mode.
+but round-off grows like that unstable mode. Likewise when K's own loop with the plant
+is not contracting (outside the hypotheses of Corollary 3): K run directly and the
+Youla loop are two different floating-point evaluations of one trajectory, and their
+round-off difference grows like that loop's sensitivity.
 
 **Why Q_K is contracting and Lipschitz.** Its state dynamics under a fixed ytilde are
 the observer in feedback with K (eq. ``eqn:innov-obsv-base-ctrl``), contracting with a
@@ -50,25 +66,26 @@ Lipschitz base controller. For an LTI plant and observer, xhat'_{t+1} = A xhat' 
 + L ytilde, so the state matrix of Q_K is the nominal closed loop of K with (A, B, C):
 condition (b) holds exactly when K stabilises the plant (Theorem 1.2 as a corollary).
 
-Known inputs eta: the paper's maps carry eta_t. The closed loop of
-:mod:`youla_ref.closed_loop` has an optional eta channel, but the construction here is
-for loops without one (Q_K reads ytilde only), so every map drops it.
-
 Symbols (``lead`` = optional ensemble axes, B = batch; paper eq. in brackets)
 
 ========= ================= ===================================================
 symbol    shape             meaning
 ========= ================= ===================================================
 ytilde    (*lead, ny, B)    innovation, Q_K's input r              (innovations)
+eta       (*lead, n_eta, B) known input (optional); Q_K then reads  (system)
+                            r = [ytilde; eta]
 utilde    (*lead, nu, B)    Q_K's output u - uhat                  (youla-ctrl)
 xhat'     (*lead, nxo, B)   observer copy inside Q_K (also s')     (observer)
 phi       (*lead, nphi, B)  K's state inside Q_K                   (generic-ctrl)
 q         (*lead, nxo+nphi, B)  Q_K's state [xhat'; phi]
 y'        (*lead, ny, B)    rebuilt measurement h(xhat') + ytilde
-u         (*lead, nu, B)    K's control h_K(phi, y')
+u         (*lead, nu, B)    K's control h_K(phi, y' [, eta])
 f_K, h_K  callables         K's state and output maps              (generic-ctrl)
 C_o       (ny, nxo)         the observer's (linear) output map h   (observer)
 Kx, Ky    (nu, nxo), (nu, ny)  base controller k(s, y) = Kx s + Ky y  (base-controller)
+E_o, E_b  (nxo, n_eta),     eta into the observer and the base     (observer),
+          (nu, n_eta)       controller (the task's eta_observer,   (base-controller)
+                            eta_base), copied inside Q_K
 ========= ================= ===================================================
 
 API
@@ -80,10 +97,12 @@ API
 - :class:`QK`: the Youla parameter Q_K, registered in :mod:`youla_ref.models`
   (``prepare``, ``sizes``, ``step``, ``step_vjp_signals``, ``params_vjp``), so
   ``closed_loop.simulate(task, Policy("youla"), qk, state0, W, V, prepared=True)`` runs
-  it; :func:`step` / :func:`step_vjp` are its step pair; :func:`initial_state` builds
-  the state that reproduces K; :func:`linear_qk` is its state-space realisation when
-  K and the observer are LTI.
-- :func:`rollout_controller`: K applied directly to a plant (the reference signal).
+  it (with eta: ``Policy("youla", eta_to_model=True)`` and ``E=...``); :func:`step` /
+  :func:`step_vjp` are its step pair; :func:`initial_state` builds the state that
+  reproduces K; :func:`linear_qk` is its state-space realisation when K and the
+  observer are LTI.
+- :func:`rollout_controller`: K applied directly to a plant (the reference signal),
+  optionally with eta.
 """
 from __future__ import annotations
 
@@ -97,28 +116,32 @@ from .blocks import BaseController, LinearObserver, LinearSS, T
 from .tree import static
 
 __all__ = ["Controller", "linear_controller", "certainty_equivalence_controller", "QK",
-           "QKCache", "step", "step_vjp", "initial_state", "split_state", "linear_qk",
-           "DirectTrajectory", "rollout_controller"]
+           "QKCache", "step", "step_vjp", "initial_state", "split_state", "split_input",
+           "linear_qk", "DirectTrajectory", "rollout_controller"]
 
 
 # ---------------------------------------------------------------------------------
-# The controller K (eq. generic-ctrl): phi+ = f_K(phi, y), u = h_K(phi, y)
+# The controller K (eq. generic-ctrl): phi+ = f_K(phi, y [, eta]), u = h_K(phi, y [, eta])
 # ---------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class Controller:
-    """A controller K in state-space form (main.tex eq. ``eqn:generic-ctrl``, eta dropped).
+    """A controller K in state-space form (main.tex eq. ``eqn:generic-ctrl``).
 
     Attributes
     ----------
-    f_K : (phi, y) -> (phi_next, cache)
-        State map; phi (*lead, n_phi, B), y (*lead, n_y, B).
-    f_K_vjp : (phi_next_bar, cache) -> (phi_bar, y_bar)
-    h_K : (phi, y) -> (u, cache)
+    f_K : (phi, y) -> (phi_next, cache), or (phi, y, eta) -> ... when n_eta > 0
+        State map; phi (*lead, n_phi, B), y (*lead, n_y, B), eta (*lead, n_eta, B).
+    f_K_vjp : (phi_next_bar, cache) -> (phi_bar, y_bar) [+ (eta_bar,) when n_eta > 0]
+    h_K : (phi, y) -> (u, cache), or (phi, y, eta) -> ... when n_eta > 0
         Output map; u (*lead, n_u, B).
-    h_K_vjp : (u_bar, cache) -> (phi_bar, y_bar)
+    h_K_vjp : (u_bar, cache) -> (phi_bar, y_bar) [+ (eta_bar,) when n_eta > 0]
     n_phi, n_y, n_u : int
         Sizes of phi, y and u.
+    n_eta : int
+        Size of the known input eta that K reads (0, the default: K is K(y) and its
+        maps take two arguments). The paper writes f_K(phi, eta, y); here eta comes
+        last so that a controller without it keeps the two-argument form.
 
     Every field is static: K is fixed (no trainable parameters), so Q_K built from it
     has an empty parameter tree and is trained *through* (signal VJPs), not trained.
@@ -131,30 +154,62 @@ class Controller:
     n_phi: int = static()
     n_y: int = static()
     n_u: int = static()
+    n_eta: int = static(0)
 
 
-def linear_controller(K: LinearSS) -> Controller:
-    """LTI K: phi+ = A_K phi + B_K y, u = C_K phi + D_K y (a :class:`blocks.LinearSS`).
+def _k_inputs(K: Controller, y: np.ndarray, eta: np.ndarray | None) -> tuple:
+    """The signal arguments of K's maps after phi: (y,) or, when K reads eta, (y, eta)."""
+    return (y, eta) if K.n_eta else (y,)
+
+
+def linear_controller(K: LinearSS, n_eta: int = 0) -> Controller:
+    """LTI K: phi+ = A_K phi + B_K e, u = C_K phi + D_K e with e = y, or e = [y; eta]
+    when ``n_eta`` > 0 (a :class:`blocks.LinearSS` whose last n_eta inputs are eta).
 
     Parameters
     ----------
     K : LinearSS
-        A_K (n_phi, n_phi), B_K (n_phi, n_y), C_K (n_u, n_phi), D_K (n_u, n_y).
+        A_K (n_phi, n_phi), B_K (n_phi, n_y + n_eta), C_K (n_u, n_phi),
+        D_K (n_u, n_y + n_eta).
+    n_eta : int
+        Number of K's inputs that are the known input eta (0: K reads y only).
     """
-    def f_K(phi, y):
-        return K.A @ phi + K.B @ y, None
+    n_phi, n_e, n_u = K.sizes
+    n_y = n_e - n_eta
+    if n_y < 1 or n_eta < 0:
+        raise ValueError(f"K has {n_e} inputs, so it cannot read n_eta = {n_eta} of them "
+                         f"as eta and at least one measurement")
+    if not n_eta:
+        def f_K(phi, y):
+            return K.A @ phi + K.B @ y, None
 
-    def f_K_vjp(phi_next_bar, cache):
-        return T(K.A) @ phi_next_bar, T(K.B) @ phi_next_bar
+        def f_K_vjp(phi_next_bar, cache):
+            return T(K.A) @ phi_next_bar, T(K.B) @ phi_next_bar
 
-    def h_K(phi, y):
-        return K.C @ phi + K.D @ y, None
+        def h_K(phi, y):
+            return K.C @ phi + K.D @ y, None
 
-    def h_K_vjp(u_bar, cache):
-        return T(K.C) @ u_bar, T(K.D) @ u_bar
+        def h_K_vjp(u_bar, cache):
+            return T(K.C) @ u_bar, T(K.D) @ u_bar
 
-    n_phi, n_y, n_u = K.sizes
-    return Controller(f_K, f_K_vjp, h_K, h_K_vjp, n_phi, n_y, n_u)
+        return Controller(f_K, f_K_vjp, h_K, h_K_vjp, n_phi, n_y, n_u)
+
+    B_y, B_eta = K.B[:, :n_y], K.B[:, n_y:]          # K.B [y; eta] = B_y y + B_eta eta
+    D_y, D_eta = K.D[:, :n_y], K.D[:, n_y:]
+
+    def f_K_eta(phi, y, eta):
+        return K.A @ phi + B_y @ y + B_eta @ eta, None
+
+    def f_K_eta_vjp(phi_next_bar, cache):
+        return T(K.A) @ phi_next_bar, T(B_y) @ phi_next_bar, T(B_eta) @ phi_next_bar
+
+    def h_K_eta(phi, y, eta):
+        return K.C @ phi + D_y @ y + D_eta @ eta, None
+
+    def h_K_eta_vjp(u_bar, cache):
+        return T(K.C) @ u_bar, T(D_y) @ u_bar, T(D_eta) @ u_bar
+
+    return Controller(f_K_eta, f_K_eta_vjp, h_K_eta, h_K_eta_vjp, n_phi, n_y, n_u, n_eta)
 
 
 class CECache(NamedTuple):
@@ -165,41 +220,85 @@ class CECache(NamedTuple):
 
 
 def certainty_equivalence_controller(observer_K: Any, k: Callable, k_vjp: Callable,
-                                     n_u: int) -> Controller:
+                                     n_u: int, n_eta: int = 0,
+                                     eta_observer: np.ndarray | None = None) -> Controller:
     """K in certainty-equivalence form: u = k(xhat_K), xhat_K+ = f_o^K(xhat_K, y, u).
 
     K's state is its own observer's estimate, phi = xhat_K (Corollary 3,
     ``cor:partial-conv-certainty-equivalence``: any such K, with an observer of the
     form ``eqn:observer-linear-innovations`` that may differ from the base one).
 
+    With ``n_eta`` > 0, K reads the known input as that form does: its observer adds
+    E_K eta (``eta_observer``, as the task's observers do) and the feedback is
+    u = k(xhat_K, eta).
+
     Parameters
     ----------
     observer_K : observer with ``step(xhat, y, u) -> (xhat_next, cache)``,
         ``step_vjp(xhat_next_bar, cache) -> (xhat_bar, y_bar, u_bar)``, ``C``, ``nx``
         (e.g. :class:`blocks.LinearObserver`)
-    k : (xhat_K) -> (u, cache), the static state feedback, u (*lead, n_u, B)
-    k_vjp : (u_bar, cache) -> xhat_K_bar
+    k : (xhat_K) -> (u, cache), the static state feedback, u (*lead, n_u, B); with
+        n_eta > 0, (xhat_K, eta) -> (u, cache)
+    k_vjp : (u_bar, cache) -> xhat_K_bar; with n_eta > 0, -> (xhat_K_bar, eta_bar)
     n_u : int
+    n_eta : int
+        Size of eta (0: K does not read it).
+    eta_observer : (nx_K, n_eta) or None
+        E_K; None with n_eta > 0 means eta reaches K only through k.
     """
     n_y = observer_K.C.shape[0]
+    if not n_eta:
+        if eta_observer is not None:
+            raise ValueError("eta_observer needs n_eta > 0")
 
-    def h_K(phi, y):
-        return k(phi)                                   # cache: k's cache
+        def h_K(phi, y):
+            return k(phi)                                   # cache: k's cache
 
-    def h_K_vjp(u_bar, cache):
-        return k_vjp(u_bar, cache), np.zeros(u_bar.shape[:-2] + (n_y, u_bar.shape[-1]))
+        def h_K_vjp(u_bar, cache):
+            return k_vjp(u_bar, cache), np.zeros(u_bar.shape[:-2] + (n_y, u_bar.shape[-1]))
 
-    def f_K(phi, y):
-        u, c_k = k(phi)                                 # the control K applies now
+        def f_K(phi, y):
+            u, c_k = k(phi)                                 # the control K applies now
+            phi_next, c_o = observer_K.step(phi, y, u)
+            return phi_next, CECache(c_o, c_k)
+
+        def f_K_vjp(phi_next_bar, cache):
+            phi_bar, y_bar, u_bar = observer_K.step_vjp(phi_next_bar, cache.observer)
+            phi_bar = phi_bar + k_vjp(u_bar, cache.k)       # phi feeds f_o and k: cotangents add
+            return phi_bar, y_bar
+
+        return Controller(f_K, f_K_vjp, h_K, h_K_vjp, observer_K.nx, n_y, n_u)
+
+    E_K = None if eta_observer is None else np.asarray(eta_observer, dtype=np.float64)
+    if E_K is not None and E_K.shape != (observer_K.nx, n_eta):
+        raise ValueError(f"eta_observer must be ({observer_K.nx}, {n_eta}), got {E_K.shape}")
+
+    def h_K_eta(phi, y, eta):
+        return k(phi, eta)                                  # cache: k's cache
+
+    def h_K_eta_vjp(u_bar, cache):
+        phi_bar, eta_bar = k_vjp(u_bar, cache)
+        return phi_bar, np.zeros(u_bar.shape[:-2] + (n_y, u_bar.shape[-1])), eta_bar
+
+    def f_K_eta(phi, y, eta):
+        u, c_k = k(phi, eta)                                # the control K applies now
         phi_next, c_o = observer_K.step(phi, y, u)
+        if E_K is not None:
+            phi_next = phi_next + E_K @ eta                 # f(xhat_K, eta, u): + E_K eta
         return phi_next, CECache(c_o, c_k)
 
-    def f_K_vjp(phi_next_bar, cache):
+    def f_K_eta_vjp(phi_next_bar, cache):
+        # + E_K eta
+        eta_bar = (np.zeros(phi_next_bar.shape[:-2] + (n_eta, phi_next_bar.shape[-1]))
+                   if E_K is None else T(E_K) @ phi_next_bar)
+        # phi_next = f_o^K(phi, y, u)
         phi_bar, y_bar, u_bar = observer_K.step_vjp(phi_next_bar, cache.observer)
-        phi_bar = phi_bar + k_vjp(u_bar, cache.k)       # phi feeds f_o and k: cotangents add
-        return phi_bar, y_bar
+        # u = k(phi, eta): phi feeds f_o and k, eta feeds E_K and k: cotangents add
+        phi_bar_k, eta_bar_k = k_vjp(u_bar, cache.k)
+        return phi_bar + phi_bar_k, y_bar, eta_bar + eta_bar_k
 
-    return Controller(f_K, f_K_vjp, h_K, h_K_vjp, observer_K.nx, n_y, n_u)
+    return Controller(f_K_eta, f_K_eta_vjp, h_K_eta, h_K_eta_vjp, observer_K.nx, n_y, n_u,
+                      n_eta)
 
 
 # ---------------------------------------------------------------------------------
@@ -208,10 +307,12 @@ def certainty_equivalence_controller(observer_K: Any, k: Callable, k_vjp: Callab
 
 @dataclass(frozen=True)
 class QK:
-    """Q_K : ytilde -> utilde of the proof of Theorem 6 (``thm:partial-converse``).
+    """Q_K : (eta, ytilde) -> utilde of the proof of Theorem 6 (``thm:partial-converse``).
 
     State q = [xhat'; phi] (*lead, nxo + n_phi, B): the observer copy (which is also
-    the base controller's state, see the module docstring) and K's state.
+    the base controller's state, see the module docstring) and K's state. Input
+    r = ytilde (*lead, ny, B), or r = [ytilde; eta] (*lead, ny + n_eta, B) when
+    :attr:`n_eta` > 0 (run it with ``closed_loop.Policy(eta_to_model=True)``).
 
     Attributes
     ----------
@@ -221,6 +322,10 @@ class QK:
         The Youla controller's observer O (the very same object the loop runs).
     base : BaseController
         The Youla controller's base controller, k(s, y) = Kx s + Ky y.
+    eta_observer : (nxo, n_eta) or None
+        E_o, the loop's eta term of the observer (``Task.eta_observer``), copied here.
+    eta_base : (nu, n_eta) or None
+        E_b, the loop's eta term of the base controller (``Task.eta_base``), copied.
 
     All fields are static (an empty parameter tree), as for :class:`models.StaticMap`.
     """
@@ -228,6 +333,8 @@ class QK:
     controller: Controller = static()
     observer: Any = static()
     base: BaseController = static()
+    eta_observer: np.ndarray | None = static(None)
+    eta_base: np.ndarray | None = static(None)
 
     def __post_init__(self):
         K, nxo, ny = self.controller, self.observer.nx, self.observer.C.shape[0]
@@ -236,17 +343,52 @@ class QK:
         if self.base.Kx.shape != (K.n_u, nxo) or self.base.Ky.shape != (K.n_u, ny):
             raise ValueError(f"base controller must have Kx ({K.n_u}, {nxo}) and Ky "
                              f"({K.n_u}, {ny}), got {self.base.Kx.shape}, {self.base.Ky.shape}")
+        widths = {K.n_eta} - {0}
+        for name, rows in (("eta_observer", nxo), ("eta_base", K.n_u)):
+            M = getattr(self, name)
+            if M is None:
+                continue
+            M = np.asarray(M, dtype=np.float64)
+            if M.ndim != 2 or M.shape[0] != rows:
+                raise ValueError(f"{name} must have {rows} rows, got shape {M.shape}")
+            object.__setattr__(self, name, M)
+            widths.add(M.shape[1])
+        if len(widths) > 1:
+            raise ValueError(f"K, eta_observer and eta_base disagree on n_eta: {widths}")
+
+    @classmethod
+    def for_task(cls, controller: Controller, task: Any) -> QK:
+        """Q_K for a :class:`closed_loop.Task`: its observer, base controller and eta
+        terms (``eta_observer``, ``eta_base``; None without eta)."""
+        return cls(controller, task.observer, task.base, task.eta_observer, task.eta_base)
+
+    @property
+    def n_eta(self) -> int:
+        """Rows of eta in Q_K's input (0: Q_K reads ytilde alone)."""
+        for M in (self.eta_observer, self.eta_base):
+            if M is not None:
+                return M.shape[1]
+        return self.controller.n_eta
 
     @property
     def sizes(self) -> tuple[int, int, int]:
-        """(n_in = ny, n_state = nxo + n_phi, n_out = nu), as :func:`models.sizes`."""
-        return self.controller.n_y, self.observer.nx + self.controller.n_phi, self.controller.n_u
+        """(n_in = ny + n_eta, n_state = nxo + n_phi, n_out = nu), as :func:`models.sizes`."""
+        K = self.controller
+        return K.n_y + self.n_eta, self.observer.nx + K.n_phi, K.n_u
 
 
 def split_state(qk: QK, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """q (*lead, nxo + n_phi, B) -> (xhat' (*lead, nxo, B), phi (*lead, n_phi, B))."""
     nxo = qk.observer.nx
     return q[..., :nxo, :], q[..., nxo:, :]
+
+
+def split_input(qk: QK, r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """r (*lead, ny [+ n_eta], B) -> (ytilde (*lead, ny, B), eta (*lead, n_eta, B) or None)."""
+    if not qk.n_eta:
+        return r, None
+    ny = qk.controller.n_y
+    return r[..., :ny, :], r[..., ny:, :]
 
 
 def initial_state(qk: QK, xhat0: np.ndarray, phi0: np.ndarray) -> np.ndarray:
@@ -279,14 +421,14 @@ class QKCache(NamedTuple):
     h_K: Any
 
 
-def step(qk: QK, q: np.ndarray, ytilde: np.ndarray):
+def step(qk: QK, q: np.ndarray, r: np.ndarray):
     """One step of Q_K (proofs.tex, the displayed dynamics of Q_K in the proof of Thm 6).
 
     Parameters
     ----------
     q : (*lead, nxo + n_phi, B)
         [xhat'; phi].
-    ytilde : (*lead, ny, B)
+    r : (*lead, ny, B) ytilde, or (*lead, ny + n_eta, B) [ytilde; eta] when n_eta > 0
 
     Returns
     -------
@@ -294,12 +436,17 @@ def step(qk: QK, q: np.ndarray, ytilde: np.ndarray):
     """
     K, O, Kb = qk.controller, qk.observer, qk.base
     xhat, phi = split_state(qk, q)
+    ytilde, eta = split_input(qk, r)
     y = O.C @ xhat + ytilde                          # y' = h(xhat') + ytilde      (ny, B)
-    u, c_h = K.h_K(phi, y)                           # u = h_K(phi, y')            (nu, B)
+    u, c_h = K.h_K(phi, *_k_inputs(K, y, eta))       # u = h_K(phi, y' [, eta])    (nu, B)
     uhat = Kb.Kx @ xhat + Kb.Ky @ y                  # uhat' = k(s', y'), s' = xhat'
+    if qk.eta_base is not None:
+        uhat = uhat + qk.eta_base @ eta              #   k(s', eta, y'): + E_b eta
     utilde = u - uhat                                # utilde = u - uhat'
     xhat_next, c_o = O.step(xhat, y, u)              # xhat'+ = f_o(xhat', u, y')
-    phi_next, c_f = K.f_K(phi, y)                    # phi+ = f_K(phi, y')
+    if qk.eta_observer is not None:
+        xhat_next = xhat_next + qk.eta_observer @ eta  #   f_o(xhat', eta, u, y'): + E_o eta
+    phi_next, c_f = K.f_K(phi, *_k_inputs(K, y, eta))  # phi+ = f_K(phi, y' [, eta])
     q_next = np.concatenate([xhat_next, phi_next], axis=-2)
     return q_next, utilde, QKCache(qk, c_o, c_f, c_h)
 
@@ -313,30 +460,46 @@ def step_vjp(cache: QKCache, q_next_bar: np.ndarray, utilde_bar: np.ndarray):
 
     Returns
     -------
-    q_bar : (*lead, nxo + n_phi, B), ytilde_bar : (*lead, ny, B)
+    q_bar : (*lead, nxo + n_phi, B)
+    r_bar : (*lead, ny, B) ytilde_bar, or (*lead, ny + n_eta, B) [ytilde_bar; eta_bar]
     """
     qk = cache.qk
     K, O, Kb = qk.controller, qk.observer, qk.base
     xhat_next_bar, phi_next_bar = split_state(qk, q_next_bar)
-    # phi+ = f_K(phi, y')
-    phi_bar, y_bar = K.f_K_vjp(phi_next_bar, cache.f_K)
-    # xhat'+ = f_o(xhat', u, y'): y' also feeds f_K, cotangents add
+    eta_bar = None
+    if qk.n_eta:
+        eta_bar = np.zeros(utilde_bar.shape[:-2] + (qk.n_eta, utilde_bar.shape[-1]))
+    # phi+ = f_K(phi, y' [, eta])
+    bars = K.f_K_vjp(phi_next_bar, cache.f_K)
+    phi_bar, y_bar = bars[0], bars[1]
+    if K.n_eta:
+        eta_bar = eta_bar + bars[2]
+    # xhat'+ = f_o(xhat', u, y') + E_o eta: y' also feeds f_K, eta too, cotangents add
+    if qk.eta_observer is not None:
+        eta_bar = eta_bar + T(qk.eta_observer) @ xhat_next_bar
     xhat_bar, y_bar_o, u_bar = O.step_vjp(xhat_next_bar, cache.observer)
     y_bar = y_bar + y_bar_o
     # utilde = u - uhat': u also feeds the observer copy, cotangents add
     u_bar = u_bar + utilde_bar
     uhat_bar = -utilde_bar
-    # uhat' = Kx xhat' + Ky y'
+    # uhat' = Kx xhat' + Ky y' + E_b eta
+    if qk.eta_base is not None:
+        eta_bar = eta_bar + T(qk.eta_base) @ uhat_bar
     xhat_bar = xhat_bar + T(Kb.Kx) @ uhat_bar
     y_bar = y_bar + T(Kb.Ky) @ uhat_bar
-    # u = h_K(phi, y')
-    phi_bar_h, y_bar_h = K.h_K_vjp(u_bar, cache.h_K)
-    phi_bar = phi_bar + phi_bar_h
-    y_bar = y_bar + y_bar_h
+    # u = h_K(phi, y' [, eta])
+    bars = K.h_K_vjp(u_bar, cache.h_K)
+    phi_bar = phi_bar + bars[0]
+    y_bar = y_bar + bars[1]
+    if K.n_eta:
+        eta_bar = eta_bar + bars[2]
     # y' = C_o xhat' + ytilde
     ytilde_bar = y_bar
     xhat_bar = xhat_bar + T(O.C) @ y_bar
-    return np.concatenate([xhat_bar, phi_bar], axis=-2), ytilde_bar
+    q_bar = np.concatenate([xhat_bar, phi_bar], axis=-2)
+    if eta_bar is None:
+        return q_bar, ytilde_bar
+    return q_bar, np.concatenate([ytilde_bar, eta_bar], axis=-2)     # r = [ytilde; eta]
 
 
 # Registration in the model dispatch of :mod:`youla_ref.models`: Q_K is its own
@@ -372,30 +535,54 @@ def _(m: QK, caches, auxes, q_next_bars, out_bars):
 # LTI realisation of Q_K (K a LinearSS, O a LinearObserver)
 # ---------------------------------------------------------------------------------
 
-def linear_qk(K: LinearSS, observer: LinearObserver, base: BaseController) -> LinearSS:
+def linear_qk(K: LinearSS, observer: LinearObserver, base: BaseController,
+              eta_observer: np.ndarray | None = None, eta_base: np.ndarray | None = None
+              ) -> LinearSS:
     """State-space realisation of Q_K when K and the observer are LTI.
 
-    Substituting y' = C xhat' + ytilde, u = C_K phi + D_K y' and uhat' = Kx xhat' + Ky y'
+    K's inputs are [y; eta] (its last n_eta columns of B_K, D_K read eta, as in
+    :func:`linear_controller`; n_eta = 0 without eta). Substituting y' = C xhat' +
+    ytilde, u = C_K phi + D_Ky y' + D_Keta eta and uhat' = Kx xhat' + Ky y' + E_b eta
     into the dynamics of :func:`step`, with q = [xhat'; phi]::
 
-        xhat'+ = (A + B D_K C) xhat' + B C_K phi + (B D_K + L) ytilde
-        phi+   = B_K C xhat'        + A_K phi   + B_K ytilde
-        utilde = (D_K C - Kx - Ky C) xhat' + C_K phi + (D_K - Ky) ytilde
+        xhat'+ = (A + B D_Ky C) xhat' + B C_K phi + (B D_Ky + L) ytilde + (B D_Keta + E_o) eta
+        phi+   = B_Ky C xhat'         + A_K phi   + B_Ky ytilde         + B_Keta eta
+        utilde = (D_Ky C - Kx - Ky C) xhat' + C_K phi + (D_Ky - Ky) ytilde + (D_Keta - E_b) eta
 
     (the observer term L (y' - C xhat') = L ytilde). The state matrix is the nominal
-    closed loop of K with (A, B, C).
+    closed loop of K with (A, B, C), whatever eta does.
+
+    Parameters
+    ----------
+    K : LinearSS with ny + n_eta inputs
+    eta_observer : (nx, n_eta) E_o or None; eta_base : (nu, n_eta) E_b or None
 
     Returns
     -------
     LinearSS
-        (nxo + n_phi) states, ny inputs, nu outputs.
+        (nxo + n_phi) states, ny + n_eta inputs ([ytilde; eta]), nu outputs.
     """
     A, B, C, L = observer.A, observer.B, observer.C, observer.L
-    AK, BK, CK, DK = K.A, K.B, K.C, K.D
+    ny, nu = C.shape[0], B.shape[1]
+    n_eta = K.sizes[1] - ny
+    for M in (eta_observer, eta_base):
+        if M is not None:
+            if n_eta not in (0, M.shape[1]):
+                raise ValueError(f"K reads {n_eta} eta inputs but E has {M.shape[1]} columns")
+            n_eta = M.shape[1]
+    n_phi = K.sizes[0]
+
+    def eta_cols(M, rows):               # a missing eta term is a zero block
+        return np.zeros((rows, n_eta)) if M is None or M.shape[1] == 0 else M
+
+    AK, CK = K.A, K.C
+    BK, DK = K.B[:, :ny], K.D[:, :ny]
+    BKe, DKe = eta_cols(K.B[:, ny:], n_phi), eta_cols(K.D[:, ny:], nu)
+    Eo, Eb = eta_cols(eta_observer, A.shape[0]), eta_cols(eta_base, nu)
     Aq = np.block([[A + B @ DK @ C, B @ CK], [BK @ C, AK]])
-    Bq = np.vstack([B @ DK + L, BK])
+    Bq = np.block([[B @ DK + L, B @ DKe + Eo], [BK, BKe]])
     Cq = np.hstack([DK @ C - base.Kx - base.Ky @ C, CK])
-    Dq = DK - base.Ky
+    Dq = np.hstack([DK - base.Ky, DKe - Eb])
     return LinearSS(Aq, Bq, Cq, Dq)
 
 
@@ -413,25 +600,38 @@ class DirectTrajectory(NamedTuple):
 
 
 def rollout_controller(plant: Any, K: Controller, x0: np.ndarray, phi0: np.ndarray,
-                       W: np.ndarray, V: np.ndarray) -> DirectTrajectory:
-    """K in feedback with a plant: y = C x + v, u = h_K(phi, y), phi+ = f_K(phi, y),
-    x+ = plant.step(x, u, w).
+                       W: np.ndarray, V: np.ndarray, *, E: np.ndarray | None = None,
+                       eta_plant: np.ndarray | None = None) -> DirectTrajectory:
+    """K in feedback with a plant: y = C x + v, u = h_K(phi, y [, eta]),
+    phi+ = f_K(phi, y [, eta]), x+ = plant.step(x, u, w) [+ E_p eta].
 
     Parameters
     ----------
     plant : with ``C`` (ny, nx) and ``step(x, u, w) -> (x_next, cache)``
     x0 : (*lead, nx, B), phi0 : (*lead, n_phi, B)
     W : (T, *lead, nw, B), V : (T, *lead, ny, B)
+    E : (T, *lead, n_eta, B) known input, or None (eta = 0)
+    eta_plant : (nx, n_eta) E_p (``Task.eta_plant``), or None (eta does not reach x)
     """
     horizon = W.shape[0]
+    lead, B = x0.shape[:-2], x0.shape[-1]
+    n_eta = K.n_eta or (0 if eta_plant is None else eta_plant.shape[1])
+    if E is None and n_eta:
+        E = np.zeros((horizon,) + lead + (n_eta, B))
+    if E is not None and E.shape != (horizon,) + lead + (n_eta, B):
+        raise ValueError(f"E must have shape ({horizon}, *{lead}, {n_eta}, {B}), "
+                         f"got {E.shape}")
     X = np.empty((horizon + 1,) + x0.shape)
     Phi = np.empty((horizon + 1,) + phi0.shape)
-    U = np.empty((horizon,) + x0.shape[:-2] + (K.n_u, x0.shape[-1]))
+    U = np.empty((horizon,) + lead + (K.n_u, B))
     Y = np.empty((horizon,) + V.shape[1:])
     X[0], Phi[0] = x0, phi0
     for t in range(horizon):
+        eta = None if E is None else E[t]
         Y[t] = plant.C @ X[t] + V[t]
-        U[t] = K.h_K(Phi[t], Y[t])[0]
-        Phi[t + 1] = K.f_K(Phi[t], Y[t])[0]
+        U[t] = K.h_K(Phi[t], *_k_inputs(K, Y[t], eta))[0]
+        Phi[t + 1] = K.f_K(Phi[t], *_k_inputs(K, Y[t], eta))[0]
         X[t + 1] = plant.step(X[t], U[t], W[t])[0]
+        if eta_plant is not None:
+            X[t + 1] = X[t + 1] + eta_plant @ eta
     return DirectTrajectory(X, Phi, U, Y)

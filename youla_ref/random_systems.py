@@ -71,7 +71,10 @@ linearly, f(x, eta, u) = f(x) + B u + B_eta eta, with the same B_eta in the obse
 feedforward term in the base controller, u_b = -K xhat + K_eta eta (state feedback:
 u_b = -K y + K_eta eta). B_eta (nx, n_eta) and K_eta (nu, n_eta) are standard normal,
 drawn after everything else, so n_eta = 0 (the default) gives the same draws as
-before. They become the task's ``eta_plant``, ``eta_observer`` and ``eta_base``.
+before. They become the task's ``eta_plant``, ``eta_observer`` and ``eta_base``. The
+stable partially observed family and the three converse generators take ``n_eta`` too;
+in the converse ones K reads eta as well (K(eta, y), Theorem 6), with its eta terms
+drawn last as well.
 """
 from __future__ import annotations
 
@@ -667,7 +670,8 @@ def partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: in
 
 def stable_partially_observed_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
                                      rate: float = 0.95, nonlinear_share: float = 0.85,
-                                     saturation: float = 3.0) -> PartiallyObservedSystem:
+                                     saturation: float = 3.0, n_eta: int = 0
+                                     ) -> PartiallyObservedSystem:
     """A strongly nonlinear, stable plant with K_b = 0 and an open-loop observer copy:
     the structure of Example 1 (ex:counter-example-1), at random.
 
@@ -680,6 +684,7 @@ def stable_partially_observed_system(rng: np.random.Generator, nx: int, nu: int,
     the plant when d = 0 (A3); every map is smooth (A4). Unlike the LQG family the
     nonlinearity carries most of the dynamics, so the innovations are strongly coupled
     to utilde and a high-gain Q can destroy contraction under d != 0 (as in Ex 1).
+    ``n_eta`` > 0 adds a known input eta (module docstring; drawn last).
     """
     A = rng.standard_normal((nx, nx))
     A *= rate * (1.0 - nonlinear_share) / _norm2(A)
@@ -691,11 +696,13 @@ def stable_partially_observed_system(rng: np.random.Generator, nx: int, nu: int,
     C = rng.standard_normal((ny, nx))
     K, L = np.zeros((nu, nx)), np.zeros((nx, ny))
     f = TanhMap(A, E, F)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
     task = closed_loop.Task(NonlinearPlant(f, B, np.eye(nx), C), NonlinearObserver(f, B, C, L),
                             BaseController(-K, np.zeros((nu, ny))),
                             QuadraticCost(np.eye(nx), np.eye(nu)), "random-po-stable")
-    return PartiallyObservedSystem(task, f, B, C, K, L, Contraction(np.eye(nx), rate),
-                                   Contraction(np.eye(2 * nx), rate))
+    return PartiallyObservedSystem(_with_eta(task, B_eta, K_eta), f, B, C, K, L,
+                                   Contraction(np.eye(nx), rate),
+                                   Contraction(np.eye(2 * nx), rate), B_eta, K_eta)
 
 
 # ---------------------------------------------------------------------------------
@@ -851,8 +858,8 @@ def stabilising_lti_controller(rng: np.random.Generator, A: np.ndarray, B: np.nd
 
 
 def converse_lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
-                        feedthrough: bool = False, radius: tuple[float, float] = (0.5, 1.3)
-                        ) -> ConverseSystem:
+                        feedthrough: bool = False, radius: tuple[float, float] = (0.5, 1.3),
+                        n_eta: int = 0) -> ConverseSystem:
     """An LTI loop and a random stabilising LTI K (Theorem 6 with f linear: Thm 1.2).
 
     The loop is :func:`lti_system` with random LQG weights (plant spectral radius in
@@ -861,6 +868,12 @@ def converse_lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
     spectral radius < 0.999 (A1; 0 after 60 halvings): the round-off mismatch
     e = xhat - xhat' of the loop's observer and Q_K's copy obeys
     e+ = (A - B K_b + B Ky C) e. K is :func:`stabilising_lti_controller`.
+
+    With ``n_eta`` > 0 a known input eta enters plant and observer (B_eta) and the base
+    controller (K_eta), as in :func:`lti_system`, and K reads it too: its realisation
+    gets eta columns, phi+ = A_K phi + B_K y + B_Keta eta, u = C_K phi + D_K y +
+    D_Keta eta (``K`` has inputs [y; eta]). B_eta, K_eta, B_Keta, D_Keta are standard
+    normal, drawn after everything else, so the rest of the system is the n_eta = 0 one.
     """
     lin = lti_system(rng, nx, nu, ny, radius=radius, random_weights=True)
     Ky = np.zeros((nu, ny))
@@ -875,13 +888,19 @@ def converse_lti_system(rng: np.random.Generator, nx: int, nu: int, ny: int,
     K = stabilising_lti_controller(rng, lin.A, lin.B, lin.C)
     task = dataclasses.replace(lin.task, base=BaseController(-lin.K, Ky),
                                name="random-lti-converse")
-    return ConverseSystem(task, converse.linear_controller(K), K=K)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
+    if n_eta:
+        # K reads eta: extra input columns (eta is an input, so K still stabilises)
+        K = LinearSS(K.A, np.hstack([K.B, rng.standard_normal((K.sizes[0], n_eta))]),
+                     K.C, np.hstack([K.D, rng.standard_normal((nu, n_eta))]))
+    return ConverseSystem(_with_eta(task, B_eta, K_eta),
+                          converse.linear_controller(K, n_eta), K=K)
 
 
 def converse_certainty_equivalence_system(rng: np.random.Generator, nx: int, nu: int,
                                           ny: int, eps: float | None = None, nh: int = 2,
-                                          radius: tuple[float, float] = (0.5, 1.2)
-                                          ) -> ConverseSystem:
+                                          radius: tuple[float, float] = (0.5, 1.2),
+                                          n_eta: int = 0) -> ConverseSystem:
     """Nonlinear partially observed plant with certainty-equivalence base and K (Cor 3).
 
     Plant x+ = A x + eps_f E tanh(F x) + B u + w, y = C x + v, with the linear part and
@@ -909,6 +928,13 @@ def converse_certainty_equivalence_system(rng: np.random.Generator, nx: int, nu:
     utilde = k(phi) + K_b xhat', so the l2 gain from ytilde-pairs to utilde-pairs with
     the same initial state is <= gamma = c g/(1 - rho) (Young's inequality), with
     g = |P^1/2 [L_b; L_K]| and c = |[K_b, -K_K] P^-1/2| + eps_k |[0, G1] P^-1/2|.
+
+    With ``n_eta`` > 0 a known input eta enters plant and both observers additively,
+    B_eta eta (K's observer is a certainty-equivalence copy of the plant, so it knows
+    B_eta), the base feedback as u_b = -K_b xhat + K_eta eta, and K's as
+    u = k(xhat_K) + K_Keta eta. B_eta, K_eta, K_Keta are standard normal, drawn after
+    everything else. eta enters Q_K's state update additively, so ``certificate`` and
+    ``gamma`` hold as stated for any eta common to the two trajectories.
 
     Returns
     -------
@@ -940,17 +966,33 @@ def converse_certainty_equivalence_system(rng: np.random.Generator, nx: int, nu:
         eps_f, eps_k = min(eps, 0.5 * (1.0 - lin.base.alpha) / per), eps
     f = TanhMap(A, eps_f * E, F)
     k = TanhMap(-K_K, eps_k * G2, G1)                           # u = k(xhat_K)
-    controller = converse.certainty_equivalence_controller(NonlinearObserver(f, B, C, L_K),
-                                                           k.apply, k.apply_vjp, nu)
+    observer_K = NonlinearObserver(f, B, C, L_K)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
+    if n_eta:
+        K_Keta = rng.standard_normal((nu, n_eta))
+
+        def k_eta(xhat_K, eta):                                 # u = k(xhat_K) + K_Keta eta
+            u, cache = k.apply(xhat_K)
+            return u + K_Keta @ eta, cache
+
+        def k_eta_vjp(u_bar, cache):
+            return k.apply_vjp(u_bar, cache), T(K_Keta) @ u_bar
+
+        controller = converse.certainty_equivalence_controller(
+            observer_K, k_eta, k_eta_vjp, nu, n_eta=n_eta, eta_observer=B_eta)
+    else:
+        controller = converse.certainty_equivalence_controller(observer_K, k.apply,
+                                                               k.apply_vjp, nu)
     task = dataclasses.replace(lin.task, plant=NonlinearPlant(f, B, np.eye(nx), C),
                                observer=NonlinearObserver(f, B, C, L_b),
                                name="random-ce-converse")
-    return ConverseSystem(task, controller, certificate=certificate, gamma=gamma)
+    return ConverseSystem(_with_eta(task, B_eta, K_eta), controller,
+                          certificate=certificate, gamma=gamma)
 
 
 def converse_state_feedback_system(rng: np.random.Generator, nx: int, nu: int,
-                                   radius: tuple[float, float] = (0.5, 1.2)
-                                   ) -> ConverseSystem:
+                                   radius: tuple[float, float] = (0.5, 1.2),
+                                   n_eta: int = 0) -> ConverseSystem:
     """A full-state nonlinear loop and a dynamic nonlinear K reading y = x (Cor 2).
 
     The loop is :func:`state_feedback_system` (random LQR weights, spectral radius in
@@ -958,6 +1000,13 @@ def converse_state_feedback_system(rng: np.random.Generator, nx: int, nu: int,
     base loop certifiably contracting (A1). K has n_phi in {1, 2, 3} states:
     phi+ = A_K phi + B_K y, u = -K y + C_K phi + 0.3 G2 tanh(G1 y), with A_K of spectral
     radius 0.8, C_K = 0.3 N(0, 1), G1 (2, nx), G2 (nu, 2) standard normal.
+
+    With ``n_eta`` > 0 a known input eta enters plant and predictor (B_eta) and the base
+    controller (u_b = -K y + K_eta eta), as in :func:`state_feedback_system`, and K reads
+    it, also inside its nonlinearity: phi+ = A_K phi + B_K y + B_Keta eta,
+    u = -K y + C_K phi + 0.3 G2 tanh(G1 y + G3 eta) + D_Keta eta. B_eta, K_eta and
+    B_Keta (n_phi, n_eta), G3 (2, n_eta), D_Keta (nu, n_eta) are standard normal, drawn
+    after everything else.
     """
     sf = state_feedback_system(rng, nx, nu, radius=radius, random_weights=True)
     n_phi = int(rng.integers(1, 4))
@@ -976,6 +1025,28 @@ def converse_state_feedback_system(rng: np.random.Generator, nx: int, nu: int,
         phi_bar, _ = dynamic.h_K_vjp(u_bar, None)                # C_K^T u_bar (D_K = 0)
         return phi_bar, static.apply_vjp(u_bar, cache)
 
-    controller = converse.Controller(dynamic.f_K, dynamic.f_K_vjp, h_K, h_K_vjp, n_phi,
-                                     nx, nu)
-    return ConverseSystem(sf.task, controller)
+    B_eta, K_eta = _eta_matrices(rng, nx, nu, n_eta)
+    if not n_eta:
+        controller = converse.Controller(dynamic.f_K, dynamic.f_K_vjp, h_K, h_K_vjp, n_phi,
+                                         nx, nu)
+        return ConverseSystem(sf.task, controller)
+    B_Keta, G3 = rng.standard_normal((n_phi, n_eta)), rng.standard_normal((2, n_eta))
+    D_Keta = rng.standard_normal((nu, n_eta))
+    dynamic = converse.linear_controller(LinearSS(AK, np.hstack([BK, B_Keta]), CK,
+                                                  np.zeros((nu, nx + n_eta))), n_eta)
+    # -K y + D_Keta eta + 0.3 G2 tanh(G1 y + G3 eta), one map of [y; eta]
+    static_eta = TanhMap(np.hstack([-sf.K, D_Keta]), 0.3 * G2, np.hstack([G1, G3]))
+
+    def h_K_eta(phi, y, eta):
+        u_phi, _ = dynamic.h_K(phi, y, eta)                      # C_K phi (D_K = 0)
+        u_e, cache = static_eta.apply(np.concatenate([y, eta], axis=-2))
+        return u_phi + u_e, cache
+
+    def h_K_eta_vjp(u_bar, cache):
+        phi_bar, _, _ = dynamic.h_K_vjp(u_bar, None)             # C_K^T u_bar
+        e_bar = static_eta.apply_vjp(u_bar, cache)               # [y; eta] feeds one map
+        return phi_bar, e_bar[..., :nx, :], e_bar[..., nx:, :]
+
+    controller = converse.Controller(dynamic.f_K, dynamic.f_K_vjp, h_K_eta, h_K_eta_vjp,
+                                     n_phi, nx, nu, n_eta)
+    return ConverseSystem(_with_eta(sf.task, B_eta, K_eta), controller)

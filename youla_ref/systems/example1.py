@@ -9,8 +9,14 @@ contracting nor Lipschitz.
 
 The system is written with the block interfaces of :mod:`youla_ref.blocks` and run by
 the same closed-loop engine as every other experiment (:mod:`youla_ref.closed_loop`),
-with Q as a fixed :class:`youla_ref.models.StaticMap`. The known reference eta is
-identically zero in the paper and is left out.
+with Q as a fixed :class:`youla_ref.models.StaticMap`.
+
+The known reference eta. The paper's plant and observer read x+ = 0.5|x| + (u - eta) + w
+and xhat+ = 0.5|xhat| + (u - eta); Fig 3 is drawn with eta = 0, which is the default
+here (no eta channel at all, so Fig 3 and its numbers are unchanged). ``task(with_eta=
+True)`` adds it through the closed loop's eta terms, E_p = E_o = -1 (``eta_plant``,
+``eta_observer``; K_b = 0 and Q(ytilde) do not read it), and ``simulate(w, eta=c)`` runs
+a constant eta = c.
 
 Symbols (scalar system, ``lead`` = optional leading ensemble axes, batch last)
 
@@ -19,6 +25,8 @@ symbol  shape            meaning                                    paper equati
 ======= ================ ========================================== =====================
 x       (*lead, 1, B)    plant state, y = C x (+ v) with C = [[1]]  (eq:example-1-sys)
 w       (*lead, 1, B)    disturbance (constant in Fig 3)            (eq:example-1-sys)
+eta     (*lead, 1, B)    known reference, enters as u - eta (0 in   (eq:example-1-sys,
+                         Fig 3; optional)                           eq:example-1-obs)
 u       (*lead, 1, B)    control u = K_b + utilde, K_b = 0          (eqn:youla-ctrl)
 xhat    (*lead, 1, B)    observer state, yhat = xhat                (eq:example-1-obs)
 ytilde  (*lead, 1, B)    innovation y - yhat                        (eqn:innovations)
@@ -34,6 +42,7 @@ xhat+ = 0.5|y| + u, and Q has gain 1.5 instead of 5.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
 from typing import NamedTuple
@@ -45,7 +54,7 @@ from youla_ref.blocks import BaseController, QuadraticCost
 
 __all__ = ["Example1Plant", "Example1Observer", "MeasuredObserver", "base_controller",
            "youla_q", "youla_q_vjp", "youla_map", "task", "simulate", "simulate_noisy",
-           "Q_GAIN", "Q_GAIN_NOISY", "Q_THRESHOLD", "IC_A", "IC_B", "DISTURBANCES",
+           "Q_GAIN", "Q_GAIN_NOISY", "Q_THRESHOLD", "IC_A", "IC_B", "DISTURBANCES", "ETA_INPUT",
            "IC_A_NOISY", "IC_B_NOISY", "NOISE_LEVELS", "N_SAMPLES"]
 
 # Fig 3 setup (spec 1.2): arrays of 25 samples, i.e. 24 updates.
@@ -61,6 +70,7 @@ NOISE_LEVELS = (1.0, 0.0)   # constant v, in drawing order
 Q_GAIN_NOISY = 1.5
 
 Q_GAIN = 5.0        # Lipschitz constant of Q, eq. (eq:example-Q)
+ETA_INPUT = -1.0    # E_p = E_o: eta enters plant and observer as u - eta
 Q_THRESHOLD = 0.5   # Q(ytilde) = Q_GAIN (Q_THRESHOLD - ytilde) for ytilde >= Q_THRESHOLD, else 0
 
 
@@ -74,9 +84,10 @@ class AbsCache(NamedTuple):
 
 @dataclass(frozen=True)
 class Example1Plant:
-    """x_{t+1} = 0.5 |x_t| + u_t + w_t, y_t = x_t (+ v_t), eq. (eq:example-1-sys), eta = 0.
+    """x_{t+1} = 0.5 |x_t| + u_t + w_t, y_t = x_t (+ v_t), eq. (eq:example-1-sys).
 
-    Sizes (nx, nu, nw, ny) = (1, 1, 1, 1).
+    Sizes (nx, nu, nw, ny) = (1, 1, 1, 1). The reference term -eta_t is added by the
+    closed loop (``Task.eta_plant``, see :func:`task`).
     """
 
     C: np.ndarray = field(default_factory=_one, init=False, repr=False)
@@ -120,10 +131,11 @@ class Example1Plant:
 
 @dataclass(frozen=True)
 class Example1Observer:
-    """xhat_{t+1} = 0.5 |xhat_t| + u_t, yhat = xhat, eq. (eq:example-1-obs), eta = 0.
+    """xhat_{t+1} = 0.5 |xhat_t| + u_t, yhat = xhat, eq. (eq:example-1-obs).
 
     A disturbance-free copy of the plant; the measurement y is not used, so its
-    cotangent is zero.
+    cotangent is zero. The reference term -eta_t is added by the closed loop
+    (``Task.eta_observer``).
     """
 
     C: np.ndarray = field(default_factory=_one, init=False, repr=False)
@@ -227,14 +239,25 @@ def youla_map(gain: float = Q_GAIN) -> models.StaticMap:
     return models.StaticMap(partial(youla_q, gain=gain), partial(youla_q_vjp, gain=gain), 1, 1)
 
 
-def task(measured: bool = False) -> closed_loop.Task:
-    """The Example 1 loop. Example 1 has no cost; a placeholder x^2 is recorded."""
+def task(measured: bool = False, with_eta: bool = False) -> closed_loop.Task:
+    """The Example 1 loop. Example 1 has no cost; a placeholder x^2 is recorded.
+
+    ``with_eta`` adds the known reference (n_eta = 1) as u - eta in plant and observer:
+    ``eta_plant = eta_observer = [[-1]]`` (observer correctness A3 still holds).
+    """
     observer = MeasuredObserver() if measured else Example1Observer()
-    return closed_loop.Task(Example1Plant(), observer, base_controller(),
+    loop = closed_loop.Task(Example1Plant(), observer, base_controller(),
                             QuadraticCost(np.eye(1), np.zeros((1, 1))), "example1")
+    if not with_eta:
+        return loop
+    E = np.array([[ETA_INPUT]])
+    return dataclasses.replace(loop, eta_plant=E, eta_observer=E)
 
 
-def _run(loop: closed_loop.Task, gain: float, ics, n_samples: int, w: float, v: float):
+def _run(measured: bool, gain: float, ics, n_samples: int, w: float, v: float,
+         eta: float):
+    with_eta = eta != 0.0                                     # eta = 0: Fig 3's loop, no E
+    loop = task(measured, with_eta)
     pairs = np.asarray(ics, dtype=np.float64)                 # (batch, 2)
     x0, xhat0 = pairs[:, 0][None, :], pairs[:, 1][None, :]    # (1, batch) each
     policy = closed_loop.Policy("youla")
@@ -243,20 +266,24 @@ def _run(loop: closed_loop.Task, gain: float, ics, n_samples: int, w: float, v: 
     state0 = closed_loop.LoopState(x=state0.x, xhat=xhat0, s2=state0.s2, q=state0.q,
                                    s1=state0.s1)
     shape = (n_samples - 1, 1, pairs.shape[0])                # (T, 1, batch)
+    E = np.full(shape, float(eta)) if with_eta else None
     return closed_loop.simulate(loop, policy, Q, state0, np.full(shape, float(w)),
-                                np.full(shape, float(v)), prepared=True)
+                                np.full(shape, float(v)), prepared=True, E=E)
 
 
-def simulate(w: float, ics=(IC_A, IC_B), n_samples: int = N_SAMPLES) -> closed_loop.Trajectory:
+def simulate(w: float, ics=(IC_A, IC_B), n_samples: int = N_SAMPLES,
+             eta: float = 0.0) -> closed_loop.Trajectory:
     """Example 1 under a constant disturbance w (spec 1.2), one batch column per IC.
 
-    Returns a :class:`closed_loop.Trajectory` with ``x`` and ``xhat`` of shape
-    (n_samples, 1, len(ics)); column 0 is trajectory a by default.
+    ``eta`` is a constant known reference (0, the default, is Fig 3: the loop without an
+    eta channel). Returns a :class:`closed_loop.Trajectory` with ``x`` and ``xhat`` of
+    shape (n_samples, 1, len(ics)); column 0 is trajectory a by default.
     """
-    return _run(task(), Q_GAIN, ics, n_samples, w, 0.0)
+    return _run(False, Q_GAIN, ics, n_samples, w, 0.0, eta)
 
 
 def simulate_noisy(v: float, ics=(IC_A_NOISY, IC_B_NOISY),
-                   n_samples: int = N_SAMPLES) -> closed_loop.Trajectory:
-    """Measurement-noise variant (spec 1.4): constant v, no process noise, gain 1.5."""
-    return _run(task(measured=True), Q_GAIN_NOISY, ics, n_samples, 0.0, v)
+                   n_samples: int = N_SAMPLES, eta: float = 0.0) -> closed_loop.Trajectory:
+    """Measurement-noise variant (spec 1.4): constant v, no process noise, gain 1.5;
+    ``eta`` as in :func:`simulate`."""
+    return _run(True, Q_GAIN_NOISY, ics, n_samples, 0.0, v, eta)
