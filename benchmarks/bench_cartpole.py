@@ -23,7 +23,7 @@ Figs 10-12 need the five runs yr, lr, nf, fr, fl (nf and fr cost what yr costs);
 needs 5 learning rates x 2 black-box models = 10 runs. Not included: Adam, drawing the
 noise, saving checkpoints, the figures' own rollouts and the mass sweep. Runs share
 nothing, so two processes could run two at a time, but on this 2-core machine two
-memory-hungry runs slow each other down (measured: together they did about 87% of the
+memory-hungry runs slow each other down (measured: together they did about 85% of the
 work of one run alone; see the README).
 """
 from __future__ import annotations
