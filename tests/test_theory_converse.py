@@ -494,6 +494,23 @@ def test_qk_lipschitz_slow(kind, seed, nx, nu, ny):
 # VJP of Q_K's step (so that a loop containing it can be trained through)
 # ---------------------------------------------------------------------------------
 
+def _qk_step_error(qk, rng, B):
+    """Entrywise central-difference error of Q_K's step VJP over (q, r); asserts < tol."""
+    n_in, nq, n_out = qk.sizes
+    q, r = rng.standard_normal((nq, B)), rng.standard_normal((n_in, B))
+    q_next_bar, out_bar = rng.standard_normal((nq, B)), rng.standard_normal((n_out, B))
+    _, _, cache = models.step(qk, q, r)
+    q_bar, r_bar, _ = models.step_vjp_signals(cache, q_next_bar, out_bar)
+
+    def loss(z):
+        qn, o, _ = models.step(qk, z["q"], z["r"])
+        return float(np.sum(qn * q_next_bar) + np.sum(o * out_bar))
+
+    err = gradcheck.entrywise_error(loss, {"q": q_bar, "r": r_bar}, {"q": q, "r": r})
+    assert err < GRAD_TOL, err
+    return err
+
+
 def _check_gradcheck(seed, nx, nu, ny):
     s = rs.converse_certainty_equivalence_system(np.random.default_rng(seed), nx, nu, ny,
                                                  eps=0.5)
@@ -501,17 +518,7 @@ def _check_gradcheck(seed, nx, nu, ny):
     rng = np.random.default_rng(seed + 4)
     B = 2
     nq = qk.sizes[1]
-    q, r = rng.standard_normal((nq, B)), rng.standard_normal((ny, B))
-    q_next_bar, out_bar = rng.standard_normal((nq, B)), rng.standard_normal((nu, B))
-    q_next, out, cache = models.step(qk, q, r)
-    q_bar, r_bar, _ = models.step_vjp_signals(cache, q_next_bar, out_bar)
-
-    def loss(z):
-        qn, o, _ = models.step(qk, z["q"], z["r"])
-        return float(np.sum(qn * q_next_bar) + np.sum(o * out_bar))
-
-    err_step = gradcheck.entrywise_error(loss, {"q": q_bar, "r": r_bar}, {"q": q, "r": r})
-    assert err_step < GRAD_TOL, err_step
+    err_step = _qk_step_error(qk, rng, B)
     # Whole closed loop with Q_K inside (plant, observer, base, Q_K): directional check
     # of closed_loop.rollout_vjp w.r.t. the initial LoopState.
     task = s.task
@@ -570,17 +577,7 @@ def _check_gradcheck_eta(kind, seed, nx, nu, ny, n_eta):
     assert n_in == ny + n_eta
     # Q_K's step, entrywise over (q, r = [ytilde; eta]): K's eta VJPs, the E_o and E_b
     # copies, and the split of r's cotangent
-    q, r = rng.standard_normal((nq, B)), rng.standard_normal((n_in, B))
-    q_next_bar, out_bar = rng.standard_normal((nq, B)), rng.standard_normal((nu, B))
-    _, _, cache = models.step(qk, q, r)
-    q_bar, r_bar, _ = models.step_vjp_signals(cache, q_next_bar, out_bar)
-
-    def loss(z):
-        qn, o, _ = models.step(qk, z["q"], z["r"])
-        return float(np.sum(qn * q_next_bar) + np.sum(o * out_bar))
-
-    err_step = gradcheck.entrywise_error(loss, {"q": q_bar, "r": r_bar}, {"q": q, "r": r})
-    assert err_step < GRAD_TOL, err_step
+    err_step = _qk_step_error(qk, rng, B)
     # The loop with Q = Q_K(eta, ytilde): closed_loop.rollout_inputs_vjp (W, V, E and the
     # initial state) against a directional central difference, and eta's cotangent alone.
     task, policy, horizon = s.task, cl.Policy("youla", eta_to_model=True), 15
