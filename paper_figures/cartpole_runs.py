@@ -26,10 +26,12 @@ and running it again continues from the last save; finished runs are not redone.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import multiprocessing
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -228,6 +230,11 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
     tiled noise is in memory. (One batch of all 7500 columns gives the same numbers but
     is memory-bound: measured here 0.95 s per step against 24 ms per 1500-column block.)
 
+    Each controller's sweep is saved in ``<out>/cartpole_runs/<scale>_sweep_<name>.npz``
+    with a fingerprint of the sweep settings and, for a learned controller, of its run
+    file (:func:`evaluation_cache`), so an interrupted sweep resumes controller by
+    controller and a retrained model is swept again.
+
     Returns {"m_p": (M,), controller: (M,)}.
     """
     s = settings(scale)
@@ -238,14 +245,51 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
     blocks = [masses[i:i + per_block] for i in range(0, masses.size, per_block)]
     out = {"m_p": masses}
     for name in controllers:
-        t_start = time.perf_counter()
         learned = None if name in cp.REFERENCES else best_controller(scale, name, out_dir, progress)
-        costs = [_sweep_block(name, learned, block, data, horizon, chunk) for block in blocks]
-        out[name] = np.concatenate(costs)
-        if progress is not None:
-            progress(f"[cartpole sweep] {name}: {masses.size} masses x {nb} samples x "
-                     f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
+        fingerprint = dict(evaluation="mass_sweep", controller=name, masses=masses.tolist(),
+                           samples=nb, horizon=horizon, test_seed=TEST_SEED,
+                           block_columns=per_block * nb, chunk=chunk,
+                           run=None if learned is None else run_digest(scale, name, out_dir))
+
+        def sweep(name=name, learned=learned) -> np.ndarray:
+            t_start = time.perf_counter()
+            costs = np.concatenate([_sweep_block(name, learned, block, data, horizon, chunk)
+                                    for block in blocks])
+            if progress is not None:
+                progress(f"[cartpole sweep] {name}: {masses.size} masses x {nb} samples x "
+                         f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
+            return costs
+
+        out[name] = evaluation_cache(Path(out_dir) / "cartpole_runs" / f"{scale}_sweep_{name}.npz",
+                                     fingerprint, sweep, progress)
     return out
+
+
+def run_digest(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT) -> str:
+    """SHA-256 of a run's saved file: identifies the trained parameters it holds."""
+    return hashlib.sha256(run_path(scale, key, out_dir).read_bytes()).hexdigest()
+
+
+def evaluation_cache(path: Path, fingerprint: dict, compute: Callable[[], np.ndarray],
+                     progress=print) -> np.ndarray:
+    """``compute()``, or its saved value if ``path`` holds one with the same fingerprint.
+
+    ``fingerprint`` is a JSON-serialisable dict of everything the value depends on; a
+    file with a different fingerprint is recomputed and overwritten (written atomically).
+    """
+    wanted = json.dumps(fingerprint, sort_keys=True)
+    if path.exists():
+        with np.load(path, allow_pickle=False) as saved:
+            if str(saved["fingerprint"]) == wanted:
+                if progress is not None:
+                    progress(f"[cartpole] loaded {path}")
+                return saved["value"]
+    value = np.asarray(compute())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, value=value, fingerprint=np.array(wanted))
+    tmp.replace(path)
+    return value
 
 
 def _sweep_block(name: str, learned, block: np.ndarray, data: cp.TestSet, horizon: int,

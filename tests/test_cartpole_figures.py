@@ -87,6 +87,43 @@ def test_mass_sweep_chunks_do_not_change_the_costs(tiny, tmp_path):
                                small["base"][0], rtol=1e-12)
 
 
+def test_mass_sweep_is_saved_per_controller_and_redone_for_a_retrained_model(tiny, tmp_path,
+                                                                             monkeypatch):
+    lines = []
+    first = cartpole_runs.mass_sweep(tiny, ("base", "yr"), tmp_path, lines.append)
+    assert sum("loaded" in line for line in lines) == 0
+    lines.clear()
+    again = cartpole_runs.mass_sweep(tiny, ("base", "yr"), tmp_path, lines.append)
+    assert sum("loaded" in line and "_sweep_" in line for line in lines) == 2
+    for name in ("base", "yr"):
+        np.testing.assert_array_equal(again[name], first[name])
+    # retrain yr with more epochs: its run file changes, so its sweep is redone
+    cartpole_runs.run_path(tiny, "yr", tmp_path).unlink()
+    monkeypatch.setitem(cartpole_runs.SETTINGS, "quick", dict(TINY, epochs=6))
+    lines.clear()
+    longer = cartpole_runs.mass_sweep(tiny, ("base", "yr"), tmp_path, lines.append)
+    assert any("loaded" in line and "_sweep_base" in line for line in lines)
+    assert not any("loaded" in line and "_sweep_yr" in line for line in lines)
+    assert not np.array_equal(longer["yr"], first["yr"])
+    np.testing.assert_array_equal(longer["base"], first["base"])
+
+
+def test_evaluation_cache_recomputes_on_a_different_fingerprint(tmp_path):
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return np.arange(3.0) * len(calls)
+
+    path = tmp_path / "value.npz"
+    a = cartpole_runs.evaluation_cache(path, {"k": 1}, compute, None)
+    b = cartpole_runs.evaluation_cache(path, {"k": 1}, compute, None)
+    c = cartpole_runs.evaluation_cache(path, {"k": 2}, compute, None)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(c, 2 * a)
+
+
 def test_cost_sums_rejects_empty_noise_chunks():
     task = cp.task(cp.masses(2))
     policy = cl.Policy("youla")
