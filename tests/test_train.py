@@ -199,6 +199,22 @@ def test_progress_lines():
     assert lines[-1].startswith("epoch 6/6")
 
 
+def test_resumable_progress_measures_time_across_save_chunks(tmp_path, monkeypatch):
+    """Elapsed time in the progress lines keeps growing across train_resumable's save
+    chunks (a fake clock ticks 10 s per reading)."""
+    ticks = iter(range(0, 10_000, 10))
+    monkeypatch.setattr(train.time, "perf_counter", lambda: float(next(ticks)))
+    lines = []
+    rng = np.random.default_rng(0)
+    train.train_resumable(tmp_path / "run.npz", doyle.task(), cl.Policy("youla"),
+                          doyle.policy_model(rng), rng,
+                          train.TrainConfig(**{**CFG.__dict__, "progress_seconds": 0.0}),
+                          None, save_every=2, progress=lines.append)
+    elapsed = [float(line.split("elapsed ")[1].split(" s")[0]) for line in lines]
+    assert len(elapsed) == CFG.epochs
+    assert all(b > a for a, b in zip(elapsed, elapsed[1:])), elapsed
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="multiple of window"):
         train.TrainConfig(epochs=5, batch=2, window=7, episode=20, learning_rate=1e-3)

@@ -144,7 +144,8 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
           rngs: Sequence[np.random.Generator] | np.random.Generator, config: TrainConfig,
           test: TestSet | None = None, *, state: TrainState | None = None,
           until: int | None = None, progress: Callable[[str], None] | None = print,
-          label: str = "", nonfinite: str = "raise") -> TrainState:
+          label: str = "", nonfinite: str = "raise",
+          clock: tuple[float, int] | None = None) -> TrainState:
     """Train ``theta0`` (optionally an ensemble of S models) and return the final state.
 
     Parameters
@@ -160,6 +161,9 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
         index) is appended to ``state.skipped``. The Adam step counter is shared by
         the ensemble and still advances, so a skipped seed's later bias corrections
         differ slightly from a separate run's.
+    clock : (``time.perf_counter()`` value, epoch) from which the progress lines'
+        elapsed time and ETA are measured (default: the start of this call);
+        :func:`train_resumable` passes its own start so they span its save chunks.
 
     Raises
     ------
@@ -181,9 +185,8 @@ def train(task: closed_loop.Task, policy: closed_loop.Policy, theta0: Any,
     rng_list = generators(state.rng_states)
     schedule = optim.step_schedule(config.learning_rate, config.epochs, config.drop_fractions)
     last_epoch = config.epochs if until is None else min(until, config.epochs)
-    t_start = time.perf_counter()
-    t_last = t_start - config.progress_seconds   # print the first line at once
-    start_epoch = state.epoch
+    t_start, start_epoch = (time.perf_counter(), state.epoch) if clock is None else clock
+    t_last = time.perf_counter() - config.progress_seconds   # print the first line at once
     if test is not None and state.epoch == 0 and not state.test_epochs:
         state.test_epochs.append(0)
         state.test_cost.append(test_cost(task, policy, state.theta, test, S))
@@ -308,11 +311,12 @@ def train_resumable(path: str | Path, task: closed_loop.Task, policy: closed_loo
         state = load_state(path, theta0)
         if progress is not None and state.epoch < config.epochs:
             progress(f"{label}resuming from epoch {state.epoch} ({path})")
+    clock = (time.perf_counter(), 0 if state is None else state.epoch)
     while state is None or state.epoch < config.epochs:
         done = 0 if state is None else state.epoch
         state = train(task, policy, theta0, rngs, config, test, state=state,
                       until=min(config.epochs, done + save_every), progress=progress,
-                      label=label, nonfinite=nonfinite)
+                      label=label, nonfinite=nonfinite, clock=clock)
         save_state(path, state, config)
     return state
 
