@@ -29,6 +29,7 @@ import argparse
 import hashlib
 import json
 import multiprocessing
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -286,7 +287,7 @@ def evaluation_cache(path: Path, fingerprint: dict, compute: Callable[[], np.nda
                 return saved["value"]
     value = np.asarray(compute())
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     np.savez(tmp, value=value, fingerprint=np.array(wanted))
     tmp.replace(path)
     return value

@@ -2,6 +2,10 @@
 runs, non-finite stops, the last-window flag, progress, and a quick Doyle run."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -188,6 +192,29 @@ def test_train_resumable_continues_and_refuses_another_config(tmp_path):
     with pytest.raises(ValueError, match="different configuration"):
         train.train_resumable(path, doyle.task(), cl.Policy("youla"), theta,
                               np.random.default_rng(0), other, None, progress=None)
+
+
+def test_train_resumable_refuses_a_run_another_process_is_training(tmp_path):
+    path = tmp_path / "run.npz"
+    lock = tmp_path / "run.npz.lock"
+    rng = np.random.default_rng(0)
+    theta = doyle.policy_model(rng)
+
+    def resume():
+        return train.train_resumable(path, doyle.task(), cl.Policy("youla"), theta,
+                                     np.random.default_rng(0), CFG, None, progress=None)
+
+    lock.write_text(str(os.getpid()))                      # a live owner
+    with pytest.raises(RuntimeError, match=f"being trained by process {os.getpid()}"):
+        resume()
+    assert not path.exists()
+    finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                              capture_output=True, text=True, check=True)
+    lock.write_text(finished.stdout.strip())               # an owner that has exited
+    state = resume()
+    assert state.epoch == CFG.epochs and path.exists() and not lock.exists()
+    lock.write_text(str(os.getpid()))                      # finished runs load without it
+    assert resume().epoch == CFG.epochs
 
 
 def test_progress_lines():

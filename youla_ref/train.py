@@ -20,8 +20,10 @@ histories, checkpoints); :func:`save_state` / :func:`load_state` write it to ``.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -300,25 +302,76 @@ def train_resumable(path: str | Path, task: closed_loop.Task, policy: closed_loo
     path = Path(path)
     if save_every < 1:
         raise ValueError(f"save_every must be >= 1, got {save_every}")
-    state = None
     wanted = json.loads(json.dumps(dataclasses.asdict(config)))
-    if path.exists():
-        with np.load(path, allow_pickle=False) as z:
-            saved = json.loads(str(z["config"]))
-        if saved != wanted:
-            raise ValueError(f"{path} holds a run with a different configuration "
-                             f"({saved} != {wanted}); delete it to start again")
-        state = load_state(path, theta0)
-        if progress is not None and state.epoch < config.epochs:
+    state = _load_run(path, theta0, wanted)
+    if state is not None and state.epoch >= config.epochs:
+        return state                                       # finished: nothing to lock
+    with _run_lock(path):
+        state = _load_run(path, theta0, wanted)            # again, now that it is ours
+        if progress is not None and state is not None and state.epoch < config.epochs:
             progress(f"{label}resuming from epoch {state.epoch} ({path})")
-    clock = (time.perf_counter(), 0 if state is None else state.epoch)
-    while state is None or state.epoch < config.epochs:
-        done = 0 if state is None else state.epoch
-        state = train(task, policy, theta0, rngs, config, test, state=state,
-                      until=min(config.epochs, done + save_every), progress=progress,
-                      label=label, nonfinite=nonfinite, clock=clock)
-        save_state(path, state, config)
+        clock = (time.perf_counter(), 0 if state is None else state.epoch)
+        while state is None or state.epoch < config.epochs:
+            done = 0 if state is None else state.epoch
+            state = train(task, policy, theta0, rngs, config, test, state=state,
+                          until=min(config.epochs, done + save_every), progress=progress,
+                          label=label, nonfinite=nonfinite, clock=clock)
+            save_state(path, state, config)
     return state
+
+
+def _load_run(path: Path, theta0: Any, wanted: dict) -> TrainState | None:
+    """The TrainState saved at ``path`` (None if absent); ValueError for another config."""
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        saved = json.loads(str(z["config"]))
+    if saved != wanted:
+        raise ValueError(f"{path} holds a run with a different configuration "
+                         f"({saved} != {wanted}); delete it to start again")
+    return load_state(path, theta0)
+
+
+@contextlib.contextmanager
+def _run_lock(path: Path):
+    """Hold ``<path>.lock`` (our pid) while training the run saved at ``path``.
+
+    A second process training the same run would waste the machine and race on the
+    file, so it gets RuntimeError naming the owner. A lock left by a process that no
+    longer exists is taken over.
+    """
+    lock = path.with_name(path.name + ".lock")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text().strip() or -1)
+            except (FileNotFoundError, ValueError):
+                owner = -1
+            if owner > 0 and _process_exists(owner):
+                raise RuntimeError(f"{path} is being trained by process {owner} "
+                                   f"(lock file {lock}); wait for it to finish or stop it"
+                                   ) from None
+            lock.unlink(missing_ok=True)                   # stale: its owner is gone
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 # ---------------------------------------------------------------------------------
@@ -351,7 +404,7 @@ def save_state(path: str | Path, state: TrainState, config: TrainConfig | None =
             arrays[f"loop_{f.name}"] = getattr(state.loop_state, f.name)
     for key, value in (extra or {}).items():
         arrays[f"extra_{key}"] = np.asarray(value)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(path)   # atomic: an interrupted save never leaves a broken file
     return path
