@@ -338,6 +338,50 @@ def trajectories(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=p
     return out
 
 
+def summary(scale: str, keys=None, out_dir: Path | str = DEFAULT_OUT) -> list[dict]:
+    """Per saved run: epochs done, final and last-5-mean test cost per seed, and the
+    spikes before and after the first learning-rate drop: the (test, seed) entries above
+    J_base, the largest entry, and the largest rise between consecutive tests of a seed
+    (a rise counts where its later test is). Read from the run files only; missing runs are
+    skipped. J_base is the base controller on the same test set (Sec. 5.4)."""
+    J_base = test_references(scale)["J_base"]
+    rows = []
+    for key in run_keys(scale) if keys is None else keys:
+        path = run_path(scale, key, out_dir)
+        if not path.exists():
+            continue
+        with np.load(path, allow_pickle=False) as z:
+            epochs, cost = z["test_epochs"], z["test_cost"]          # (n,), (n, seeds)
+            done, skipped = int(z["epoch"]), len(z["skipped"])
+        drop = int(round(parse_key(key)[2][0] * settings(scale)["epochs"]))
+        finite = np.where(np.isfinite(cost), cost, np.inf)
+        rise = finite[1:] / finite[:-1]
+        row = dict(key=key, epochs=done, final=cost[-1], last5=cost[-5:].mean(axis=0),
+                   J_base=J_base, skipped=skipped)
+        for part, sel in (("before_drop", epochs <= drop), ("after_drop", epochs > drop)):
+            c, r = finite[sel], rise[sel[1:]]
+            row[part] = dict(tests=c.size, above_base=int((c > J_base).sum()),
+                             max=float(c.max()) if c.size else np.nan,
+                             max_rise=float(r.max()) if r.size else np.nan)
+        rows.append(row)
+    return rows
+
+
+def print_summary(rows: list[dict], print_line=print) -> None:
+    """The :func:`summary` rows as a Markdown table."""
+    print_line("| run | epochs | final test per seed | mean of last 5 | (test, seed) entries > base "
+               "(before / after drop) | max test (before / after) | max rise (before / after) |")
+    print_line("|---|---|---|---|---|---|---|")
+    for r in rows:
+        b, a = r["before_drop"], r["after_drop"]
+        print_line(f"| {r['key']} | {r['epochs']} | {', '.join(f'{v:.4g}' for v in r['final'])} "
+                   f"| {np.mean(r['last5']):.4g} | {b['above_base']}/{b['tests']} / "
+                   f"{a['above_base']}/{a['tests']} | {b['max']:.4g} / {a['max']:.4g} "
+                   f"| {b['max_rise']:.3g} / {a['max_rise']:.3g} |")
+    if rows:
+        print_line(f"(J_base = {rows[0]['J_base']:.4g} on the same test set)")
+
+
 def _train_one(args: tuple[str, str, str]) -> tuple[str, float]:
     scale, key, out_dir = args
     t0 = time.perf_counter()
@@ -369,7 +413,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-black-box", action="store_true",
                         help="only the five architectures of Sec. 5.1")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--summary", action="store_true",
+                        help="print the saved runs' test costs and spikes; train nothing")
     args = parser.parse_args(argv)
+    if args.summary:
+        print_summary(summary(args.scale, args.keys or None, args.out))
+        return
     keys = args.keys or run_keys(args.scale, black_box=not args.no_black_box)
     t0 = time.perf_counter()
     for key, seconds in train_all(args.scale, keys, args.out, args.workers).items():

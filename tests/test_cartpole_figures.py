@@ -108,6 +108,21 @@ def test_mass_sweep_is_saved_per_controller_and_redone_for_a_retrained_model(tin
     np.testing.assert_array_equal(longer["base"], first["base"])
 
 
+def test_summary_reads_the_saved_runs(tiny, tmp_path):
+    _, state = cartpole_runs.trained(tiny, "yr", tmp_path, _silent)
+    rows = cartpole_runs.summary(tiny, ["yr", "fl"], tmp_path)     # fl not trained: skipped
+    assert [r["key"] for r in rows] == ["yr"]
+    cost = np.array(state.test_cost)
+    np.testing.assert_array_equal(rows[0]["final"], cost[-1])
+    J_base = cartpole_runs.test_references(tiny)["J_base"]
+    above = rows[0]["before_drop"]["above_base"] + rows[0]["after_drop"]["above_base"]
+    assert above == int((cost > J_base).sum())
+    assert rows[0]["before_drop"]["tests"] + rows[0]["after_drop"]["tests"] == cost.size
+    lines = []
+    cartpole_runs.print_summary(rows, lines.append)
+    assert lines[2].startswith("| yr | 4 |")
+
+
 def test_evaluation_cache_recomputes_on_a_different_fingerprint(tmp_path):
     calls = []
 
