@@ -253,13 +253,17 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
                            run=None if learned is None else run_digest(scale, name, out_dir))
 
         def sweep(name=name, learned=learned) -> np.ndarray:
-            t_start = time.perf_counter()
-            costs = np.concatenate([_sweep_block(name, learned, block, data, horizon, chunk)
-                                    for block in blocks])
+            t_start, costs = time.perf_counter(), []
+            for j, block in enumerate(blocks):
+                costs.append(_sweep_block(name, learned, block, data, horizon, chunk))
+                elapsed = time.perf_counter() - t_start
+                if progress is not None and j + 1 < len(blocks):
+                    progress(f"[cartpole sweep] {name}: block {j + 1}/{len(blocks)} in "
+                             f"{elapsed:.0f} s, ETA {elapsed / (j + 1) * (len(blocks) - j - 1):.0f} s")
             if progress is not None:
                 progress(f"[cartpole sweep] {name}: {masses.size} masses x {nb} samples x "
                          f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
-            return costs
+            return np.concatenate(costs)
 
         out[name] = evaluation_cache(Path(out_dir) / "cartpole_runs" / f"{scale}_sweep_{name}.npz",
                                      fingerprint, sweep, progress)
