@@ -38,7 +38,7 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
 
     cfg = results["config"]
     fig = plt.figure(figsize=figsize(550, 370))
-    grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.36])
+    grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.5])
     xc_lim = 0.75 * results["xc_base"].max()     # max over samples and times (Sec. 6.3)
     u_lim = 0.4 * results["u_base"].max()
     n_h = cfg["trajectory_episodes"]
@@ -70,7 +70,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     foot.axis("off")
     foot.text(0.5, 1.0, "Test horizon/Train horizon", ha="center", va="top",
               transform=foot.transAxes)
-    legend = foot.legend(handles=handles, loc="lower center", ncol=3, frameon=False,
+    legend = foot.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.45),
+                         ncol=3, frameon=False,
                          handlelength=1.2, columnspacing=0.8, handletextpad=0.4,
                          fontsize="small")
     for line in legend.get_lines():
