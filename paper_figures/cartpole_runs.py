@@ -386,6 +386,33 @@ def print_summary(rows: list[dict], print_line=print) -> None:
         print_line(f"(J_base = {rows[0]['J_base']:.4g} on the same test set)")
 
 
+def episode_costs(scale: str, key: str, m_p: float | None = None,
+                  out_dir: Path | str = DEFAULT_OUT) -> np.ndarray:
+    """Mean stage cost per episode (seeds, episodes) of every seed's model of a run.
+
+    Without ``m_p``: the Fig 10b long rollout (test seed 1, the batch's masses,
+    ``long_episodes`` episodes). With ``m_p``: the mass-sweep samples (``sweep_batch``
+    ICs and noise, ``sweep_episodes`` episodes) at that one pole mass. A cost that grows
+    from episode to episode beyond the training horizon (1 episode) shows instability
+    the training never saw.
+    """
+    s = settings(scale)
+    if m_p is None:
+        n_ep = s["long_episodes"]
+        data = cp.test_set(TEST_SEED, s["batch"], n_ep * s["episode"])
+    else:
+        n_ep = s["sweep_episodes"]
+        data = cp.sweep_set(s["sweep_batch"], n_ep * s["episode"], TEST_SEED)
+        data = data._replace(m_p=np.full(s["sweep_batch"], float(m_p)))
+    policy, state = trained(scale, key, out_dir, None)
+    out = []
+    for i in range(len(s["seeds"])):
+        model = models.prepare(train.select_seed(state.theta, i))[0]
+        g = rollout_costs(policy, model, data).mean(axis=-1)            # (T,)
+        out.append(g.reshape(n_ep, s["episode"]).mean(axis=1))
+    return np.array(out)
+
+
 def _train_one(args: tuple[str, str, str]) -> tuple[str, float]:
     scale, key, out_dir = args
     t0 = time.perf_counter()
@@ -419,9 +446,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--summary", action="store_true",
                         help="print the saved runs' test costs and spikes; train nothing")
+    parser.add_argument("--episodes", action="store_true",
+                        help="print each seed's mean cost per episode of a long rollout "
+                             "(trains the runs first if needed)")
+    parser.add_argument("--mass", type=float, default=None,
+                        help="with --episodes: the sweep samples at this pole mass")
     args = parser.parse_args(argv)
     if args.summary:
         print_summary(summary(args.scale, args.keys or None, args.out))
+        return
+    if args.episodes:
+        for key in args.keys or list(MAIN_ARCHITECTURES):
+            costs = episode_costs(args.scale, key, args.mass, args.out)
+            for seed, row in zip(settings(args.scale)["seeds"], costs):
+                print(f"{key} seed {seed}: " + " ".join(f"{c:.4g}" for c in row), flush=True)
         return
     keys = args.keys or run_keys(args.scale, black_box=not args.no_black_box)
     t0 = time.perf_counter()

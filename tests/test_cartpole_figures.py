@@ -123,6 +123,19 @@ def test_summary_reads_the_saved_runs(tiny, tmp_path):
     assert lines[2].startswith("| yr | 4 |")
 
 
+def test_episode_costs_are_the_per_seed_rollout_costs(tiny, tmp_path):
+    s = cartpole_runs.settings(tiny)
+    costs = cartpole_runs.episode_costs(tiny, "yr", None, tmp_path)
+    assert costs.shape == (len(s["seeds"]), s["long_episodes"])
+    policy, model = cartpole_runs.best_controller(tiny, "yr", tmp_path, _silent)
+    data = cp.test_set(cartpole_runs.TEST_SEED, s["batch"], s["long_episodes"] * s["episode"])
+    g = cartpole_runs.rollout_costs(policy, model, data).mean(axis=-1)
+    best = list(s["seeds"]).index(cartpole_runs.BEST_SEED)
+    np.testing.assert_allclose(costs[best], g.reshape(-1, s["episode"]).mean(axis=1), rtol=1e-12)
+    at_mass = cartpole_runs.episode_costs(tiny, "yr", 0.2, tmp_path)
+    assert at_mass.shape == (len(s["seeds"]), s["sweep_episodes"])
+
+
 def test_evaluation_cache_recomputes_on_a_different_fingerprint(tmp_path):
     calls = []
 
