@@ -452,6 +452,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--mass", type=float, default=None,
                         help="with --episodes: the sweep samples at this pole mass")
     args = parser.parse_args(argv)
+    if args.mass is not None and not args.episodes:
+        parser.error("--mass needs --episodes")
     if args.summary:
         print_summary(summary(args.scale, args.keys or None, args.out))
         return
