@@ -346,8 +346,9 @@ def summary(scale: str, keys=None, out_dir: Path | str = DEFAULT_OUT) -> list[di
     """Per saved run: epochs done, final and last-5-mean test cost per seed, and the
     spikes before and after the first learning-rate drop: the (test, seed) entries above
     J_base, the largest entry, and the largest rise between consecutive tests of a seed
-    (a rise counts where its later test is). Read from the run files only; missing runs are
-    skipped. J_base is the base controller on the same test set (Sec. 5.4)."""
+    (a rise counts where its later test is), and the number of (epoch, seed) updates
+    skipped as non-finite (black-box runs, Sec. 7). Read from the run files only; missing
+    runs are left out. J_base is the base controller on the same test set (Sec. 5.4)."""
     J_base = test_references(scale)["J_base"]
     rows = []
     for key in run_keys(scale) if keys is None else keys:
@@ -374,14 +375,15 @@ def summary(scale: str, keys=None, out_dir: Path | str = DEFAULT_OUT) -> list[di
 def print_summary(rows: list[dict], print_line=print) -> None:
     """The :func:`summary` rows as a Markdown table."""
     print_line("| run | epochs | final test per seed | mean of last 5 | (test, seed) entries > base "
-               "(before / after drop) | max test (before / after) | max rise (before / after) |")
-    print_line("|---|---|---|---|---|---|---|")
+               "(before / after drop) | max test (before / after) | max rise (before / after) "
+               "| skipped updates |")
+    print_line("|---|---|---|---|---|---|---|---|")
     for r in rows:
         b, a = r["before_drop"], r["after_drop"]
         print_line(f"| {r['key']} | {r['epochs']} | {', '.join(f'{v:.4g}' for v in r['final'])} "
                    f"| {np.mean(r['last5']):.4g} | {b['above_base']}/{b['tests']} / "
                    f"{a['above_base']}/{a['tests']} | {b['max']:.4g} / {a['max']:.4g} "
-                   f"| {b['max_rise']:.3g} / {a['max_rise']:.3g} |")
+                   f"| {b['max_rise']:.3g} / {a['max_rise']:.3g} | {r['skipped']} |")
     if rows:
         print_line(f"(J_base = {rows[0]['J_base']:.4g} on the same test set)")
 

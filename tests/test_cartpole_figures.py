@@ -121,6 +121,7 @@ def test_summary_reads_the_saved_runs(tiny, tmp_path):
     lines = []
     cartpole_runs.print_summary(rows, lines.append)
     assert lines[2].startswith("| yr | 4 |")
+    assert rows[0]["skipped"] == len(state.skipped) == 0 and lines[2].endswith("| 0 |")
 
 
 def test_episode_costs_are_the_per_seed_rollout_costs(tiny, tmp_path):
