@@ -23,4 +23,37 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
+
+def _keep_freed_memory() -> bool:
+    """Keep freed memory in the process for reuse (glibc only; a no-op elsewhere).
+
+    Back-propagation through time keeps every step's cache until the backward pass,
+    then frees it all, once per window. glibc's malloc serves arrays above its mmap
+    threshold (128 KiB at first, raised only as big blocks are freed) with fresh pages
+    from the kernel and hands them back on free, so a window page-faults much of its
+    cache in again (the black-box LSTM of Fig 13, ensemble 6 and batch 64: 0.5 MB per
+    cached array, about 0.8 GB per window). Measured on the paper-scale black-box runs
+    (README, "Speed"): 4% of an epoch for one run alone, 11-13% with two runs side by
+    side. Raising the mmap threshold to glibc's maximum (32 MiB) and the trim threshold
+    to 1 GiB makes the next window reuse the same memory. It changes no numbers, only
+    where arrays live; the cost is that the process keeps its peak heap. Skipped if the
+    user set either MALLOC_*_ variable (glibc reads them at start-up) or
+    YOULA_REF_MALLOC=system.
+    """
+    if _os.environ.get("YOULA_REF_MALLOC") == "system" or any(
+            v in _os.environ for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        return False
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version                # present in glibc only
+    except (OSError, AttributeError):           # not glibc (macOS, Windows, musl)
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 * 2 ** 20)) and bool(mallopt(M_TRIM_THRESHOLD, 2 ** 30))
+
+
+MALLOC_TUNED = _keep_freed_memory()
+
 __version__ = "0.1.0"
