@@ -1,4 +1,4 @@
-"""Smoke tests of benchmarks/bench_ren.py and bench_rollout.py: they run end to end and
+"""Smoke tests of the benchmarks (bench_ren, bench_rollout, bench_training): they run end to end and
 their numbers make sense.
 
 No timing thresholds (the machine may be shared); only that every time, flop count
@@ -111,3 +111,22 @@ def test_bench_cartpole_quick(tmp_path):
     assert math.isclose(r["run_hours"], expected, rel_tol=1e-12)
     assert math.isclose(res["fig_13_hours"], 5 * res["architectures"]["bb_mlp"]["run_hours"])
     assert json.loads(out.read_text())["architectures"].keys() == res["architectures"].keys()
+
+
+def _malloc_tunable() -> bool:
+    import youla_ref
+    return youla_ref.MALLOC_TUNED
+
+
+def test_bench_training_quick(tmp_path):
+    bench = _load_bench("bench_training")
+    out = tmp_path / "bench.json"
+    res = bench.main(["--quick", "--epochs", "4", "--runs", "lr", "yr",
+                      "--json", str(out)])
+    assert set(res["modes"]) == {"tuned", "system"}
+    for mode, m in res["modes"].items():
+        assert m["malloc_tuned"] == (mode == "tuned") or not _malloc_tunable()
+        assert set(m["alone"]) == set(m["together"]) == {"lr", "yr"}
+        for path, value in _numbers(m):
+            assert math.isfinite(value) and value > 0, f"{mode}{path} = {value}"
+    assert json.loads(out.read_text()) == res
