@@ -1,7 +1,7 @@
 """Seconds per training epoch of cart-pole runs, alone and side by side, with and
 without youla_ref's malloc setting (``youla_ref._keep_freed_memory``).
 
-    python benchmarks/bench_training.py                       # black-box LSTM + MLP, 25 epochs (~8 min)
+    python benchmarks/bench_training.py                       # black-box LSTM + MLP, 25 epochs (~10 min)
     python benchmarks/bench_training.py --runs yr fl --epochs 10
     python benchmarks/bench_training.py --quick               # smoke run at the quick scale
 
@@ -29,12 +29,12 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 MODES = {"tuned": {}, "system": {"YOULA_REF_MALLOC": "system"}}
 
 
 def worker(scale: str, key: str, epochs: int) -> dict:
     """Train ``key`` for ``epochs`` epochs in this process; seconds per epoch."""
-    sys.path.insert(0, str(REPO))
     import youla_ref
     from paper_figures import cartpole_runs as runs
     from youla_ref import train
@@ -67,17 +67,20 @@ def _collect(procs: list[subprocess.Popen]) -> list[dict]:
 def run(keys: list[str], epochs: int, scale: str, progress=print) -> dict:
     res = {"scale": scale, "epochs": epochs, "cores": os.cpu_count(), "modes": {}}
     for mode in MODES:
-        alone = {}
+        alone = []
         for key in keys:
             progress(f"[bench_training] {mode}: {key} alone ...")
-            (r,) = _collect([_launch(scale, key, epochs, mode)])
-            alone[key] = r["seconds_per_epoch"]
+            alone += _collect([_launch(scale, key, epochs, mode)])
         progress(f"[bench_training] {mode}: {', '.join(keys)} together ...")
-        together = {r["key"]: r["seconds_per_epoch"]
-                    for r in _collect([_launch(scale, k, epochs, mode) for k in keys])}
+        together = _collect([_launch(scale, k, epochs, mode) for k in keys])
+        tuned = {r["malloc_tuned"] for r in alone + together}
+        if len(tuned) != 1:
+            raise RuntimeError(f"the {mode} workers disagree on the malloc setting: {tuned}")
+        alone_s, together_s = ({r["key"]: r["seconds_per_epoch"] for r in rs}
+                               for rs in (alone, together))
         res["modes"][mode] = dict(
-            alone=alone, together=together, malloc_tuned=r["malloc_tuned"],
-            throughput=sum(alone[k] / together[k] for k in keys))
+            alone=alone_s, together=together_s, malloc_tuned=tuned.pop(),
+            throughput=sum(alone_s[k] / together_s[k] for k in keys))
     return res
 
 
@@ -108,7 +111,6 @@ def main(argv=None) -> dict | None:
         return None
     if args.epochs < 1:
         parser.error(f"--epochs must be >= 1, got {args.epochs}")
-    sys.path.insert(0, str(REPO))
     from paper_figures.cartpole_runs import parse_key
     for key in args.runs:
         try:

@@ -32,8 +32,9 @@ def _keep_freed_memory() -> bool:
     threshold (128 KiB at first, raised only as big blocks are freed) with fresh pages
     from the kernel and hands them back on free, so a window page-faults much of its
     cache in again (the black-box LSTM of Fig 13, ensemble 6 and batch 64: 0.5 MB per
-    cached array, about 0.8 GB per window). Measured on the paper-scale black-box runs
-    (README, "Speed"): 4% of an epoch for one run alone, 11-13% with two runs side by
+    cached array, about 0.8 GB per window). ``benchmarks/bench_training.py`` on the
+    paper-scale black-box runs (README, cart-pole runs): without this setting an epoch
+    took 7% (LSTM) and 2% (MLP) longer alone, 16% and 6% longer with two runs side by
     side. Raising the mmap threshold to glibc's maximum (32 MiB) and the trim threshold
     to 1 GiB makes the next window reuse the same memory. It changes no numbers, only
     where arrays live; the cost is that the process keeps its peak heap. Skipped if the
