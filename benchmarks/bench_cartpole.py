@@ -36,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits beside us
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_ren import blas_report, time_call  # noqa: E402  (imports youla_ref before NumPy)
+from bench_ren import blas_report, format_machine, machine_report, time_call  # noqa: E402  (imports youla_ref before NumPy)
 
 import numpy as np  # noqa: E402
 
@@ -78,7 +78,8 @@ def run(names, quick: bool = False, repeats: int | None = None) -> dict:
     s = QUICK if quick else PAPER
     repeats = repeats or (1 if quick else 3)
     test_steps = min(200, s["test_horizon"])
-    out = {"settings": s, "blas": blas_report(), "architectures": {}}
+    out = {"settings": s, "machine": machine_report(), "blas": blas_report(),
+           "architectures": {}}
     for name in names:
         out["architectures"][name] = bench_architecture(name, s, repeats, 0.0, test_steps)
     arch = out["architectures"]
@@ -91,7 +92,8 @@ def run(names, quick: bool = False, repeats: int | None = None) -> dict:
 def format_report(res: dict) -> str:
     s = res["settings"]
     blas = res["blas"]
-    lines = [f"BLAS: {blas.get('library', '?')}, {blas.get('threads', '?')} thread(s)",
+    lines = [format_machine(res["machine"]),
+             f"BLAS: {blas.get('library', '?')}, {blas.get('threads', '?')} thread(s)",
              f"S = {s['seeds']} seeds, batch {s['batch']}, {s['window']}-step window, "
              f"{s['test_horizon']}-step test; one run = {s['epochs']} epochs, a test every "
              f"{s['test_every']}",

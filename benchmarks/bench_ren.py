@@ -204,6 +204,33 @@ def blas_report() -> dict[str, Any]:
                 setting=origin, env={v: os.environ.get(v) for v in _BLAS_VARS})
 
 
+def cpu_model() -> str:
+    """The processor's name (``/proc/cpuinfo`` on Linux, else :func:`platform.processor`):
+    timings here differ severalfold between machines, so every report names its CPU."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_report() -> dict[str, Any]:
+    """Versions, CPU model and count, platform and load average of this machine."""
+    return dict(python=platform.python_version(), numpy=np.__version__,
+                cpus=os.cpu_count(), cpu=cpu_model(), platform=platform.platform(),
+                loadavg=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                youla_ref=youla_ref.__version__)
+
+
+def format_machine(m: dict[str, Any]) -> str:
+    """One line of :func:`machine_report`."""
+    load = " ".join(f"{x:.2f}" for x in m["loadavg"]) if m["loadavg"] else "n/a"
+    return (f"youla-ref {m['youla_ref']}  numpy {m['numpy']}  python {m['python']}  "
+            f"{m['cpus']} x {m['cpu']}  load avg {load}")
+
+
 def time_call(fn: Callable[[], Any], repeats: int, min_sample: float,
               warmup: int = 3) -> dict[str, float]:
     """Median and min seconds per call of ``fn`` over ``repeats`` timed samples.
@@ -343,11 +370,7 @@ def run(workloads: Sequence[Workload], repeats: int, horizon: int, gemm_size: in
         for key in ("step", "step_vjp", "step_and_vjp", "window", "ensemble_window"):
             r[key]["fraction_of_dgemm"] = r[key]["gflops"] / gemm["gflops"]
         results.append(r)
-    machine = dict(python=platform.python_version(), numpy=np.__version__,
-                   cpus=os.cpu_count(), platform=platform.platform(),
-                   loadavg=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-                   youla_ref=youla_ref.__version__)
-    return dict(machine=machine, blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
+    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
                 min_sample=min_sample, seed=SEED, results=results)
 
 
@@ -355,10 +378,8 @@ def format_report(res: dict[str, Any]) -> str:
     """Fixed-width text tables of :func:`run`'s results."""
     m, blas, g = res["machine"], res["blas"], res["dgemm"]
     per_core = f"{g['gflops_per_core']:.1f}" if g["gflops_per_core"] else "n/a"
-    load = " ".join(f"{x:.2f}" for x in m["loadavg"]) if m["loadavg"] else "n/a"
     lines = [
-        f"youla-ref {m['youla_ref']}  numpy {m['numpy']}  python {m['python']}  "
-        f"cpus {m['cpus']}  load avg {load}",
+        format_machine(m),
         f"BLAS: {blas['library']}  ({blas['config']})",
         f"BLAS threads in effect: {blas['threads']}  [{blas['threads_source']}]; "
         f"{blas['setting']}",

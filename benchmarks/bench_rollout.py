@@ -135,16 +135,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits beside us
 
 # First: bench_ren records the user's BLAS settings, then imports youla_ref before NumPy.
-from bench_ren import (blas_report, dgemm_rate, step_flops,  # noqa: E402
-                       step_vjp_flops, time_call)
-
-import youla_ref  # noqa: E402  (already imported by bench_ren, before NumPy)
+from bench_ren import (blas_report, dgemm_rate, format_machine, machine_report,  # noqa: E402
+                       step_flops, step_vjp_flops, time_call)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from typing import Any, Sequence  # noqa: E402
 
@@ -432,10 +428,7 @@ def run(names: Sequence[str], repeats: int, horizon: int, gemm_size: int,
                 t["fraction_of_dgemm"] = t["gflops_window"] / gemm["gflops"]
         results[name] = dict(workload=asdict(w), single=single, ensemble=ens,
                              projection=project(w, ens))
-    machine = dict(python=platform.python_version(), numpy=np.__version__,
-                   cpus=os.cpu_count(), youla_ref=youla_ref.__version__,
-                   loadavg=list(os.getloadavg()) if hasattr(os, "getloadavg") else None)
-    return dict(machine=machine, blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
+    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
                 seed=SEED, results=results, targets=verdicts(results, horizon))
 
 
@@ -446,9 +439,7 @@ def _hours(seconds: float) -> str:
 def format_report(res: dict[str, Any]) -> str:
     """Text tables of :func:`run`'s results."""
     mach, blas, g, T = res["machine"], res["blas"], res["dgemm"], res["horizon"]
-    load = "n/a" if mach["loadavg"] is None else " ".join(f"{x:.2f}" for x in mach["loadavg"])
-    out = [f"youla-ref {mach['youla_ref']}, numpy {mach['numpy']}, python {mach['python']}, "
-           f"{mach['cpus']} cpus, load avg {load}",
+    out = [format_machine(mach),
            f"BLAS {blas['library']}: {blas['threads']} thread(s) in effect "
            f"[{blas['threads_source']}]; {blas['setting']}",
            f"dgemm reference ({g['size']}^2 float64): {g['gflops']:.1f} GFLOP/s "

@@ -102,6 +102,8 @@ def test_bench_cartpole_quick(tmp_path):
     out = tmp_path / "cartpole.json"
     res = bench.main(["--quick", "--architectures", "yr", "fl", "bb_mlp", "--json", str(out)])
     assert set(res["architectures"]) == {"yr", "fl", "bb_mlp"}
+    assert res["machine"]["cpu"] and res["machine"]["cpus"] >= 1    # timings name the CPU
+    assert res["machine"]["cpu"] in bench.format_report(res)
     for path, value in _numbers(res["architectures"]):
         assert math.isfinite(value) and value > 0, path
     r = res["architectures"]["yr"]
