@@ -55,7 +55,8 @@ BLACK_BOX_DROPS = (0.75, 0.875)
 
 # Sec. 5.3-5.5 and 7 (paper); the quick scale keeps windows, episodes, the test-set
 # construction, the model sizes and the drop fractions, with fewer seeds, epochs,
-# masses and learning rates (Sec. 0.14).
+# masses and learning rates and a one-episode test (Sec. 0.14). The tests were half
+# of the quick runs' time at the paper's 1600 steps.
 SETTINGS = {
     "paper": dict(seeds=(0, 1, 2, 5, 6, 7), epochs=1600, batch=64, window=200, episode=800,
                   test_every=5, test_horizon=1600, save_every=25, progress_seconds=60.0,
@@ -63,7 +64,7 @@ SETTINGS = {
                   long_episodes=12, sweep_episodes=8, sweep_per_range=50, sweep_batch=50,
                   trajectory_episodes=8),
     "quick": dict(seeds=(0, 2), epochs=16, batch=16, window=200, episode=800,
-                  test_every=4, test_horizon=1600, save_every=8, progress_seconds=10.0,
+                  test_every=4, test_horizon=800, save_every=8, progress_seconds=10.0,
                   bb_learning_rates=(1e-3, 1e-2),
                   long_episodes=3, sweep_episodes=2, sweep_per_range=4, sweep_batch=8,
                   trajectory_episodes=2),
