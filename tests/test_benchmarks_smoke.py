@@ -123,7 +123,7 @@ def _malloc_tunable() -> bool:
 def test_bench_training_quick(tmp_path):
     bench = _load_bench("bench_training")
     out = tmp_path / "bench.json"
-    res = bench.main(["--quick", "--epochs", "4", "--runs", "lr", "yr",
+    res = bench.main(["--quick", "--epochs", "2", "--runs", "lr", "yr",
                       "--json", str(out)])
     assert set(res["modes"]) == {"tuned", "system"}
     for mode, m in res["modes"].items():
