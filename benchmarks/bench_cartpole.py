@@ -36,7 +36,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits beside us
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_ren import blas_report, format_machine, machine_report, time_call  # noqa: E402  (imports youla_ref before NumPy)
+# bench_ren imports youla_ref before NumPy
+from bench_ren import blas_report, format_machine, machine_report, time_call  # noqa: E402
 
 import numpy as np  # noqa: E402
 

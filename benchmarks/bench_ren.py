@@ -370,8 +370,8 @@ def run(workloads: Sequence[Workload], repeats: int, horizon: int, gemm_size: in
         for key in ("step", "step_vjp", "step_and_vjp", "window", "ensemble_window"):
             r[key]["fraction_of_dgemm"] = r[key]["gflops"] / gemm["gflops"]
         results.append(r)
-    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
-                min_sample=min_sample, seed=SEED, results=results)
+    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats,
+                horizon=horizon, min_sample=min_sample, seed=SEED, results=results)
 
 
 def format_report(res: dict[str, Any]) -> str:

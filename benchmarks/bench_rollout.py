@@ -428,8 +428,8 @@ def run(names: Sequence[str], repeats: int, horizon: int, gemm_size: int,
                 t["fraction_of_dgemm"] = t["gflops_window"] / gemm["gflops"]
         results[name] = dict(workload=asdict(w), single=single, ensemble=ens,
                              projection=project(w, ens))
-    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats, horizon=horizon,
-                seed=SEED, results=results, targets=verdicts(results, horizon))
+    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats,
+                horizon=horizon, seed=SEED, results=results, targets=verdicts(results, horizon))
 
 
 def _hours(seconds: float) -> str:
