@@ -30,6 +30,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits beside us
 MODES = {"tuned": {}, "system": {"YOULA_REF_MALLOC": "system"}}
 
 
@@ -65,7 +66,8 @@ def _collect(procs: list[subprocess.Popen]) -> list[dict]:
 
 
 def run(keys: list[str], epochs: int, scale: str, progress=print) -> dict:
-    res = {"scale": scale, "epochs": epochs, "cores": os.cpu_count(), "modes": {}}
+    from bench_ren import machine_report      # here, not at the top: workers skip it
+    res = {"scale": scale, "epochs": epochs, "machine": machine_report(), "modes": {}}
     for mode in MODES:
         alone = []
         for key in keys:
@@ -85,8 +87,9 @@ def run(keys: list[str], epochs: int, scale: str, progress=print) -> dict:
 
 
 def format_report(res: dict) -> str:
-    lines = [f"{res['epochs']} epochs per run, {res['scale']} scale, {res['cores']} cores; "
-             f"seconds per epoch",
+    from bench_ren import format_machine
+    lines = [format_machine(res["machine"]),
+             f"{res['epochs']} epochs per run, {res['scale']} scale; seconds per epoch",
              f"{'malloc':<8}{'run':<18}{'alone':>8}{'together':>10}"]
     for mode, m in res["modes"].items():
         for key in m["alone"]:

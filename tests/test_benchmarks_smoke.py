@@ -126,6 +126,7 @@ def test_bench_training_quick(tmp_path):
     res = bench.main(["--quick", "--epochs", "2", "--runs", "lr", "yr",
                       "--json", str(out)])
     assert set(res["modes"]) == {"tuned", "system"}
+    assert res["machine"]["cpu"] in bench.format_report(res)          # timings name the CPU
     for mode, m in res["modes"].items():
         assert m["malloc_tuned"] == (mode == "tuned") or not _malloc_tunable()
         assert set(m["alone"]) == set(m["together"]) == {"lr", "yr"}
