@@ -2,12 +2,13 @@
 
 Examples
 --------
-``python -m paper_figures``                    every registered figure, paper scale
-``python -m paper_figures fig3 --scale quick`` one figure at CI scale
-``python -m paper_figures fig3 --plot-only``   re-plot from the cached ``.npz``
+``python -m paper_figures``                    every registered figure, quick scale
+``python -m paper_figures fig10 --scale paper`` one figure at the paper's settings (hours)
+``python -m paper_figures fig3 --plot-only``   redraw from the cached results
 
 Names are case-insensitive and leading zeros are ignored (``fig03`` = ``fig3``).
-Exit code 2 for an unknown name (or any other usage error).
+Exit code 2 for an unknown name (or any other usage error), 1 when ``--plot-only`` finds
+no cached results (a one-line message names the command that makes them).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-# name -> module with run(scale, out_dir, plot_only) -> list[Path].
+# name -> module with run(scale, out_dir, plot_only, cache) -> list[Path].
 # A new figure or table is one line here, in paper order.
 FIGURES: dict[str, str] = {
     "fig1": "paper_figures.fig01_architectures",
@@ -37,7 +38,8 @@ FIGURES: dict[str, str] = {
     "tables": "paper_figures.tables",
 }
 
-from paper_figures.common import DEFAULT_OUT  # noqa: E402
+from paper_figures.common import (PAPER_TIME, HelpFormatter, MissingResults,  # noqa: E402
+                                  add_common_options)
 from youla_ref import fast  # noqa: E402
 
 
@@ -54,16 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m paper_figures",
         description="Regenerate the paper's figures and tables.",
-        epilog="known figures: " + ", ".join(FIGURES),
+        epilog="Known figures: " + ", ".join(FIGURES) + ". " + PAPER_TIME,
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("names", nargs="*",
-                        help="figures to make (default: all), e.g. fig3 or fig03")
-    parser.add_argument("--scale", choices=("quick", "paper"), default="paper",
-                        help="'quick' for CI, 'paper' for the paper's settings")
-    parser.add_argument("--plot-only", action="store_true",
-                        help="re-plot from cached results without recomputing")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
-                        help=f"output folder (default: {DEFAULT_OUT})")
+    parser.add_argument("names", nargs="*", default=[],
+                        help="figures to make, e.g. fig3 or fig03 (none given: all)")
+    add_common_options(parser)
     args = parser.parse_args(argv)
 
     names = [canonical_name(n) for n in args.names] or list(FIGURES)
@@ -79,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{name}] {FIGURES[name]} (scale={args.scale}"
               f"{', plot only' if args.plot_only else ''}) ...", flush=True)
         start = time.perf_counter()
-        written = module.run(args.scale, args.out, plot_only=args.plot_only)
+        try:
+            written = module.run(args.scale, args.out, plot_only=args.plot_only, cache=args.cache)
+        except MissingResults as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 1
         elapsed = time.perf_counter() - start
         print(f"[{name}] done in {elapsed:.1f} s, wrote:", flush=True)
         for path in written:

@@ -1,7 +1,8 @@
 """The cart-pole training runs behind Figs 10-13 (settings: docs/experiments.md).
 
 Every cart-pole figure reads the same trained models, so they are trained once here,
-saved under ``<out>/cartpole_runs/`` and resumed from there:
+saved under ``<cache>/cartpole_runs/`` and resumed from there (the cache folder,
+outside the source tree: ``paper_figures.common.cache_dir``):
 
 * the five architectures of Table 3 and Fig 10 (``yr``, ``lr``, ``nf``, ``fr``, ``fl``), all seeds
   as one ensemble per architecture (Figs 10, 11, 12, and the Youla band of Fig 13);
@@ -20,7 +21,8 @@ Each run is a :func:`youla_ref.train.train_resumable` file, saved every
 ``save_every`` epochs: interrupting the command (or ``python -m paper_figures fig10``)
 and running it again continues from the last save; finished runs are not redone.
 
-    python -m paper_figures.cartpole_runs --scale paper --workers 2     # all runs
+    python -m paper_figures.cartpole_runs                               # every quick run
+    python -m paper_figures.cartpole_runs --scale paper --workers 2     # all paper runs
     python -m paper_figures.cartpole_runs --scale paper yr fl           # some runs
 """
 from __future__ import annotations
@@ -41,7 +43,7 @@ from youla_ref import fast, models, train
 from youla_ref.runs import train_resumable
 from youla_ref.systems import cartpole as cp
 
-from .common import DEFAULT_OUT, SCALES, check_scale, running_average
+from .common import SCALES, HelpFormatter, cache_dir, check_scale, running_average
 
 MAIN_ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl")    # creation and training order
 BLACK_BOX = ("bb_mlp", "bb_lstm")
@@ -140,22 +142,39 @@ def initial(scale: str, key: str) -> tuple[cl.Policy, Any, list[np.random.Genera
     return policy, theta, rngs
 
 
-def run_path(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT) -> Path:
-    return Path(out_dir) / "cartpole_runs" / f"{scale}_{key}.npz"
+def run_path(scale: str, key: str, cache: Path | str | None = None) -> Path:
+    """The resumable run file ``<cache>/cartpole_runs/<scale>_<key>.npz`` (cache: :func:`cache_dir`)."""
+    return cache_dir(cache) / "cartpole_runs" / f"{scale}_{key}.npz"
 
 
-def trained(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
+def trained(scale: str, key: str, cache: Path | str | None = None,
             progress=print, until: int | None = None) -> tuple[cl.Policy, train.TrainState]:
-    """Train (or resume, or just load) one run; returns (policy, final TrainState)."""
+    """Train (or resume, or just load) one run; returns (policy, final TrainState).
+
+    A paper-scale run that trained in this call writes its summary
+    (:func:`write_run_summary`) at once, so that work done at different times and on
+    different machines composes through the committed summaries."""
     s = settings(scale)
     policy, theta0, rngs = initial(scale, key)
     arch = parse_key(key)[0]
+    path = run_path(scale, key, cache)
+    epoch_before = _saved_epoch(path)
     state = train_resumable(
-        run_path(scale, key, out_dir), task(scale), policy, theta0, rngs, config(scale, key),
+        path, task(scale), policy, theta0, rngs, config(scale, key),
         test_set(scale), save_every=s["save_every"], until=until, progress=progress,
         every=s["progress_seconds"], **fast.TRAINING,
         label=f"[cartpole {key}] ", nonfinite="skip" if arch in BLACK_BOX else "raise")
+    if scale == "paper" and _saved_epoch(path) > epoch_before:
+        write_run_summary(scale, key, cache)
     return policy, state
+
+
+def _saved_epoch(path: Path) -> int:
+    """The epoch a run file has reached (0 when there is none)."""
+    if not path.exists():
+        return 0
+    with np.load(path, allow_pickle=False) as z:
+        return int(z["epoch"])
 
 
 def best_model(scale: str, state: train.TrainState) -> Any:
@@ -171,18 +190,18 @@ SWEEP_CONTROLLERS = ("base", "lti_lqg_nominal", "yr", "lr", "nf", "fr", "fl", "t
                      "lti_lqg_known")                     # the 9 swept (Fig 10c plots 6)
 
 
-def best_controller(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
+def best_controller(scale: str, key: str, cache: Path | str | None = None,
                     progress=print) -> tuple[cl.Policy, Any]:
     """(policy, prepared seed-2 model) of a trained run (training it first if needed)."""
-    policy, state = trained(scale, key, out_dir, progress)
+    policy, state = trained(scale, key, cache, progress)
     return policy, fast.prepare(best_model(scale, state))[0]
 
 
-def test_curves(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+def test_curves(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
     """{key: test costs (n_tests, seeds)} and the shared test epochs."""
     out = {}
     for key in keys:
-        _, state = trained(scale, key, out_dir, progress)
+        _, state = trained(scale, key, cache, progress)
         out[key] = np.array(state.test_cost)
         out["test_epochs"] = np.array(state.test_epochs)
     return out
@@ -208,21 +227,21 @@ def test_references(scale: str) -> dict:
             "J_opt": reference_costs("tv_lqg", data).mean()}
 
 
-def long_rollouts(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+def long_rollouts(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
     """Running time-averages of the batch-mean cost over ``long_episodes`` episodes
     (Figs 10b, 12b): seed-2 models of ``keys``, then "base" and "tv_lqg"."""
     s = settings(scale)
     data = cp.test_set(TEST_SEED, s["batch"], s["long_episodes"] * s["episode"])
     out = {}
     for key in keys:
-        out[key] = running_average(rollout_costs(*best_controller(scale, key, out_dir, progress),
+        out[key] = running_average(rollout_costs(*best_controller(scale, key, cache, progress),
                                                  data).mean(axis=-1))
     for kind in ("base", "tv_lqg"):
         out[kind] = running_average(reference_costs(kind, data).mean(axis=-1))
     return out
 
 
-def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = DEFAULT_OUT,
+def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, cache: Path | str | None = None,
                progress=print, chunk: int = 400, block_columns: int = 1500) -> dict:
     """Time-averaged batch-mean cost per mass of the Fig 10c sweep.
 
@@ -233,7 +252,7 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
     tiled noise is in memory. (One batch of all 7500 columns gives the same numbers but
     is memory-bound: measured here 0.95 s per step against 24 ms per 1500-column block.)
 
-    Each controller's sweep is saved in ``<out>/cartpole_runs/<scale>_sweep_<name>.npz``
+    Each controller's sweep is saved in ``<cache>/cartpole_runs/<scale>_sweep_<name>.npz``
     with a fingerprint of the sweep settings and, for a learned controller, of its run
     file (:func:`evaluation_cache`), so an interrupted sweep resumes controller by
     controller and a retrained model is swept again.
@@ -248,11 +267,11 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
     blocks = [masses[i:i + per_block] for i in range(0, masses.size, per_block)]
     out = {"m_p": masses}
     for name in controllers:
-        learned = None if name in cp.REFERENCES else best_controller(scale, name, out_dir, progress)
+        learned = None if name in cp.REFERENCES else best_controller(scale, name, cache, progress)
         fingerprint = dict(evaluation="mass_sweep", controller=name, masses=masses.tolist(),
                            samples=nb, horizon=horizon, test_seed=TEST_SEED,
                            block_columns=per_block * nb, chunk=chunk,
-                           run=None if learned is None else run_digest(scale, name, out_dir))
+                           run=None if learned is None else run_digest(scale, name, cache))
 
         def sweep(name=name, learned=learned) -> np.ndarray:
             t_start, costs = time.perf_counter(), []
@@ -267,14 +286,14 @@ def mass_sweep(scale: str, controllers=SWEEP_CONTROLLERS, out_dir: Path | str = 
                          f"{horizon} steps in {time.perf_counter() - t_start:.0f} s")
             return np.concatenate(costs)
 
-        out[name] = evaluation_cache(Path(out_dir) / "cartpole_runs" / f"{scale}_sweep_{name}.npz",
+        out[name] = evaluation_cache(cache_dir(cache) / "cartpole_runs" / f"{scale}_sweep_{name}.npz",
                                      fingerprint, sweep, progress)
     return out
 
 
-def run_digest(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT) -> str:
+def run_digest(scale: str, key: str, cache: Path | str | None = None) -> str:
     """SHA-256 of a run's saved file: identifies the trained parameters it holds."""
-    return hashlib.sha256(run_path(scale, key, out_dir).read_bytes()).hexdigest()
+    return hashlib.sha256(run_path(scale, key, cache).read_bytes()).hexdigest()
 
 
 def evaluation_cache(path: Path, fingerprint: dict, compute: Callable[[], np.ndarray],
@@ -329,13 +348,13 @@ def _sweep_block(name: str, learned, block: np.ndarray, data: cp.TestSet, horizo
     return total.reshape(block.size, nb).mean(axis=1) / horizon
 
 
-def trajectories(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=print) -> dict:
+def trajectories(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
     """Fig 11 rollouts: x_c and u (T, 3) for the seed-2 models and the base."""
     s = settings(scale)
     data = cp.trajectory_set(cp.FIG11_MASSES, s["trajectory_episodes"] * s["episode"], TEST_SEED)
     out = {"m_p": data.m_p}
     zero = models.zero_map(cp.ny, cp.nu)
-    runs = [(key, best_controller(scale, key, out_dir, progress)) for key in keys]
+    runs = [(key, best_controller(scale, key, cache, progress)) for key in keys]
     for key, (policy, model) in runs + [("base", (cl.Policy("youla"), zero))]:
         task = cp.task(data.m_p)
         state0 = cl.initial_state(task, policy, model, data.x0)
@@ -344,7 +363,7 @@ def trajectories(scale: str, keys, out_dir: Path | str = DEFAULT_OUT, progress=p
     return out
 
 
-def summary(scale: str, keys=None, out_dir: Path | str = DEFAULT_OUT) -> list[dict]:
+def summary(scale: str, keys=None, cache: Path | str | None = None) -> list[dict]:
     """Per saved run: epochs done, final and last-5-mean test cost per seed, and the
     spikes before and after the first learning-rate drop: the (test, seed) entries above
     J_base, the largest entry, and the largest rise between consecutive tests of a seed
@@ -354,7 +373,7 @@ def summary(scale: str, keys=None, out_dir: Path | str = DEFAULT_OUT) -> list[di
     J_base = test_references(scale)["J_base"]
     rows = []
     for key in run_keys(scale) if keys is None else keys:
-        path = run_path(scale, key, out_dir)
+        path = run_path(scale, key, cache)
         if not path.exists():
             continue
         with np.load(path, allow_pickle=False) as z:
@@ -393,14 +412,14 @@ def code_version() -> str:
         return f"youla-ref {youla_ref.__version__}"
 
 
-def write_run_summary(scale: str, key: str, out_dir: Path | str = DEFAULT_OUT,
+def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
                       dest: Path | str = REFERENCE_RUNS, trained_with: str | None = None) -> Path:
     """A small JSON summary of one saved run (to commit): settings, code version, the
     test-cost curve of every seed, the training-loss curve, the final test costs and the
     skipped updates. ``<dest>/<scale>_<key>.json``; the run file itself stays in the cache.
     ``trained_with`` names the code version that trained the run (default: this checkout's,
     :func:`code_version`)."""
-    path = run_path(scale, key, out_dir)
+    path = run_path(scale, key, cache)
     if not path.exists():
         raise FileNotFoundError(f"no saved run {path}: train it first "
                                 f"(python -m paper_figures.cartpole_runs --scale {scale} {key})")
@@ -436,7 +455,7 @@ def print_summary(rows: list[dict], print_line=print) -> None:
 
 
 def episode_costs(scale: str, key: str, m_p: float | None = None,
-                  out_dir: Path | str = DEFAULT_OUT) -> np.ndarray:
+                  cache: Path | str | None = None) -> np.ndarray:
     """Mean stage cost per episode (seeds, episodes) of every seed's model of a run.
 
     Without ``m_p``: the Fig 10b long rollout (test seed 1, the batch's masses,
@@ -453,7 +472,7 @@ def episode_costs(scale: str, key: str, m_p: float | None = None,
         n_ep = s["sweep_episodes"]
         data = cp.sweep_set(s["sweep_batch"], n_ep * s["episode"], TEST_SEED)
         data = data._replace(m_p=np.full(s["sweep_batch"], float(m_p)))
-    policy, state = trained(scale, key, out_dir, None)
+    policy, state = trained(scale, key, cache, None)
     out = []
     for i in range(len(s["seeds"])):
         model = fast.prepare(train.select_seed(state.theta, i))[0]
@@ -463,13 +482,13 @@ def episode_costs(scale: str, key: str, m_p: float | None = None,
 
 
 def _train_one(args: tuple) -> tuple[str, float]:
-    scale, key, out_dir, until = args
+    scale, key, cache, until = args
     t0 = time.perf_counter()
-    trained(scale, key, out_dir, progress=lambda line: print(line, flush=True), until=until)
+    trained(scale, key, cache, progress=lambda line: print(line, flush=True), until=until)
     return key, time.perf_counter() - t0
 
 
-def train_all(scale: str, keys: list[str] | None = None, out_dir: Path | str = DEFAULT_OUT,
+def train_all(scale: str, keys: list[str] | None = None, cache: Path | str | None = None,
               workers: int = 1, until: int | None = None) -> dict[str, float]:
     """Train every run in ``keys`` (default all), ``workers`` runs at a time.
 
@@ -478,24 +497,36 @@ def train_all(scale: str, keys: list[str] | None = None, out_dir: Path | str = D
     keys = run_keys(scale) if keys is None else list(keys)
     for key in keys:
         parse_key(key)                                   # fail early on a bad name
-    jobs = [(scale, key, str(out_dir), until) for key in keys]
+    jobs = [(scale, key, str(cache_dir(cache)), until) for key in keys]
     if workers <= 1:
         return dict(map(_train_one, jobs))
     with multiprocessing.get_context("fork").Pool(workers) as pool:
         return dict(pool.imap_unordered(_train_one, jobs))
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("keys", nargs="*", help="runs (default: all), e.g. yr fl bb_lstm_lr0.001")
-    parser.add_argument("--scale", choices=SCALES, default="paper")
-    parser.add_argument("--workers", type=int, default=1)
+def command_line() -> argparse.ArgumentParser:
+    """The parser of ``python -m paper_figures.cartpole_runs``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m paper_figures.cartpole_runs", description=__doc__.splitlines()[0],
+        formatter_class=HelpFormatter,
+        epilog="Warning: --scale paper trains as in the paper; on a 2-core machine the five "
+               "architectures take about 8 h, the black-box sweep 17-34 h more. --scale quick "
+               "(the default) trains every run in a few minutes.")
+    parser.add_argument("keys", nargs="*", default=[],
+                        help="runs, e.g. yr fl bb_lstm_lr0.001 (none given: every run of the scale)")
+    parser.add_argument("--scale", choices=SCALES, default="quick",
+                        help="'quick' for a small run of every architecture; 'paper' for the "
+                             "paper's settings (hours: see below)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="runs trained at the same time, one process each")
     parser.add_argument("--no-black-box", action="store_true",
                         help="only the five main architectures (yr, lr, nf, fr, fl)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="folder for the resumable run files (default: $YOULA_REF_CACHE, "
+                             f"else $XDG_CACHE_HOME/youla-ref, else ~/.cache/youla-ref; now {cache_dir()})")
     parser.add_argument("--write-summaries", action="store_true",
                         help="write paper_figures/reference/runs/<scale>_<key>.json for every "
-                             "saved run among the keys (default all); train nothing")
+                             "saved run among the keys (none given: all); train nothing")
     parser.add_argument("--summary", action="store_true",
                         help="print the saved runs' test costs and spikes; train nothing")
     parser.add_argument("--episodes", action="store_true",
@@ -504,28 +535,33 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--until", type=int, default=None,
                         help="stop every run after this epoch (resumable to the full run later)")
     parser.add_argument("--mass", type=float, default=None,
-                        help="with --episodes: the sweep samples at this pole mass")
+                        help="with --episodes: the sweep samples at this pole mass (kg)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = command_line()
     args = parser.parse_args(argv)
     fast.configure()
     if args.mass is not None and not args.episodes:
         parser.error("--mass needs --episodes")
     if args.write_summaries:
         for key in args.keys or run_keys(args.scale):
-            if run_path(args.scale, key, args.out).exists():
-                print(write_run_summary(args.scale, key, args.out))
+            if run_path(args.scale, key, args.cache).exists():
+                print(write_run_summary(args.scale, key, args.cache))
         return
     if args.summary:
-        print_summary(summary(args.scale, args.keys or None, args.out))
+        print_summary(summary(args.scale, args.keys or None, args.cache))
         return
     if args.episodes:
         for key in args.keys or list(MAIN_ARCHITECTURES):
-            costs = episode_costs(args.scale, key, args.mass, args.out)
+            costs = episode_costs(args.scale, key, args.mass, args.cache)
             for seed, row in zip(settings(args.scale)["seeds"], costs):
                 print(f"{key} seed {seed}: " + " ".join(f"{c:.4g}" for c in row), flush=True)
         return
     keys = args.keys or run_keys(args.scale, black_box=not args.no_black_box)
     t0 = time.perf_counter()
-    for key, seconds in train_all(args.scale, keys, args.out, args.workers, args.until).items():
+    for key, seconds in train_all(args.scale, keys, args.cache, args.workers, args.until).items():
         print(f"[cartpole] {key}: {seconds / 60:.1f} min")
     print(f"[cartpole] all done in {(time.perf_counter() - t0) / 60:.1f} min")
 

@@ -2,16 +2,25 @@
 and the plot helpers (seed bands, moving and running averages).
 
 A figure module defines ``compute(scale) -> dict`` (simulate / train, no plotting; or
-``compute(scale, out_dir)`` when it keeps resumable runs in the output folder) and
+``compute(scale, cache)`` when it keeps resumable runs in the cache folder) and
 ``plot(results, out_dir) -> list[Path]`` (no computing), then
 ``run = figure_runner(NAME, compute, plot)``. :func:`figure_runner` caches the results
-as ``<out_dir>/<NAME>_<scale>.npz`` so that ``--plot-only`` redraws without training.
+as ``<cache>/figures/<NAME>_<scale>.npz`` so that ``--plot-only`` redraws without training.
+
+Two folders: ``out_dir`` receives the figures (PDF and PNG; default
+``paper_figures/output/``), the cache folder everything computed (results, resumable
+training runs, sweep evaluations). The cache folder is, in order: the ``cache``
+argument (``--cache``), ``$YOULA_REF_CACHE``, ``$XDG_CACHE_HOME/youla-ref``,
+``~/.cache/youla-ref``: outside the source tree, so a fresh checkout or ``git clean``
+keeps hours of training.
 """
 from __future__ import annotations
 
 import argparse
 import inspect
 import json
+import os
+import re
 from pathlib import Path
 from typing import Callable
 
@@ -21,9 +30,42 @@ from youla_ref import fast
 
 SCALES = ("quick", "paper")
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+CACHE_ENV = "YOULA_REF_CACHE"
 
-__all__ = ["SCALES", "DEFAULT_OUT", "check_scale", "save_results", "load_results",
-           "figure_runner", "figure_main", "drawn_figure", "band", "moving_average", "running_average"]
+# Wall time of ``--scale paper`` on a 2-core Xeon @ 2.00GHz, one process
+# (docs/reproduction.md); shown by ``--help``.
+PAPER_TIME = ("Warning: --scale paper trains as in the paper, on a 2-core machine 1.5-3 h "
+              "for Figs 7-8, 8 h for Figs 10-12 (shared cart-pole runs) and 17-34 h more for "
+              "Fig 13; --scale quick (the default) makes every figure in about 5 min.")
+
+__all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "PAPER_TIME", "cache_dir", "MissingResults",
+           "HelpFormatter", "check_scale", "save_results", "load_results", "figure_runner", "figure_main",
+           "add_common_options", "drawn_figure", "band", "moving_average", "running_average"]
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each option's default, except the empty ones (None, False, [])."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class MissingResults(FileNotFoundError):
+    """``--plot-only`` found no cached results; the message names the command that makes them."""
+
+
+def cache_dir(cache: Path | str | None = None) -> Path:
+    """The cache folder: ``cache`` if given, else ``$YOULA_REF_CACHE``, else
+    ``$XDG_CACHE_HOME/youla-ref``, else ``~/.cache/youla-ref`` (not created here)."""
+    if cache is not None:
+        return Path(cache).expanduser()
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    if os.environ.get("XDG_CACHE_HOME"):
+        return Path(os.environ["XDG_CACHE_HOME"]).expanduser() / "youla-ref"
+    return Path.home() / ".cache" / "youla-ref"
 
 
 def check_scale(scale: str) -> str:
@@ -43,9 +85,10 @@ def save_results(path: Path, results: dict) -> Path:
     return path
 
 
-def load_results(path: Path) -> dict:
+def load_results(path: Path, remedy: str = "run without --plot-only first") -> dict:
+    """Read a :func:`save_results` file; :class:`MissingResults` (naming ``remedy``) if absent."""
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: run without --plot-only first")
+        raise MissingResults(f"no results in {path}: {remedy}")
     with np.load(path, allow_pickle=False) as data:
         out = {k: data[k] for k in data.files if k != "config_json"}
         out["config"] = json.loads(str(data["config_json"])) if "config_json" in data.files else {}
@@ -54,21 +97,23 @@ def load_results(path: Path) -> dict:
 
 def figure_runner(name: str, compute: Callable[[str], dict],
                   plot: Callable[[dict, Path], list[Path]], per_scale: bool = True):
-    """``run(scale, out_dir, plot_only) -> list[Path]`` for one figure (see module doc)."""
-    def run(scale: str = "paper", out_dir: Path | str = DEFAULT_OUT,
-            plot_only: bool = False) -> list[Path]:
+    """``run(scale, out_dir, plot_only, cache) -> list[Path]`` for one figure (see module doc)."""
+    def run(scale: str = "quick", out_dir: Path | str = DEFAULT_OUT,
+            plot_only: bool = False, cache: Path | str | None = None) -> list[Path]:
         check_scale(scale)
-        out_dir = Path(out_dir)
-        cache = out_dir / (f"{name}_{scale}.npz" if per_scale else f"{name}.npz")
+        out_dir, cache = Path(out_dir), cache_dir(cache)
+        results_path = cache / "figures" / (f"{name}_{scale}.npz" if per_scale else f"{name}.npz")
         written: list[Path] = []
         if plot_only:
-            results = load_results(cache)
+            short = re.sub(r"^fig0*(\d+).*", r"fig\1", name)      # fig03_example1 -> fig3
+            command = f"python -m paper_figures {short}" + (f" --scale {scale}" if per_scale else "")
+            results = load_results(results_path, remedy=f"make them with `{command}`")
         else:
             if len(inspect.signature(compute).parameters) >= 2:
-                results = compute(scale, out_dir)     # e.g. to find or resume saved runs
+                results = compute(scale, cache)       # e.g. to find or resume saved runs
             else:
                 results = compute(scale)
-            written.append(save_results(cache, results))
+            written.append(save_results(results_path, results))
         return written + plot(results, out_dir)
 
     run.__doc__ = f"Compute (or, with plot_only, load) the results of {name} and draw it."
@@ -77,14 +122,32 @@ def figure_runner(name: str, compute: Callable[[str], dict],
 
 def figure_main(run: Callable, description: str, argv: list[str] | None = None) -> None:
     """The per-script command line: ``python -m paper_figures.figNN_... [--scale] ...``."""
-    parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--scale", choices=SCALES, default="paper")
-    parser.add_argument("--plot-only", action="store_true")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser = argparse.ArgumentParser(description=description, epilog=PAPER_TIME,
+                                     formatter_class=HelpFormatter)
+    add_common_options(parser)
     args = parser.parse_args(argv)
     fast.configure()
-    for path in run(args.scale, args.out, args.plot_only):
+    try:
+        written = run(args.scale, args.out, args.plot_only, args.cache)
+    except MissingResults as error:
+        parser.exit(1, f"error: {error}\n")
+    for path in written:
         print(path)
+
+
+def add_common_options(parser: argparse.ArgumentParser) -> None:
+    """``--scale``, ``--plot-only``, ``--out`` and ``--cache``, shared by both figure commands."""
+    parser.add_argument("--scale", choices=SCALES, default="quick",
+                        help="'quick' for a small run of every experiment; 'paper' for the "
+                             "paper's settings (hours of training: see below)")
+    parser.add_argument("--plot-only", action="store_true",
+                        help="redraw from the cached results without computing")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help="folder for the figures (PDF and PNG)")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help=f"folder for results and resumable training runs (default: "
+                             f"${CACHE_ENV}, else $XDG_CACHE_HOME/youla-ref, else "
+                             f"~/.cache/youla-ref; now {cache_dir()})")
 
 
 def drawn_figure(name: str, save: Callable[[Path], list[Path]], description: str):

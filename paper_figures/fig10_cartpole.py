@@ -40,15 +40,15 @@ SWEEP_STYLE = {     # panel (c): the six plotted controllers
 Y_TOP_C = 10 ** 4.5
 
 
-def compute(scale: str, out_dir: Path) -> dict:
+def compute(scale: str, cache: Path) -> dict:
     t0 = time.perf_counter()
     s = runs.settings(scale)
-    curves = runs.test_curves(scale, ("yr", "fl"), out_dir)
+    curves = runs.test_curves(scale, ("yr", "fl"), cache)
     refs = runs.test_references(scale)
-    long = runs.long_rollouts(scale, ("yr", "fl"), out_dir)
+    long = runs.long_rollouts(scale, ("yr", "fl"), cache)
     # the six plotted controllers; docs/experiments.md lists three more (lr, nf, fr),
     # not plotted
-    sweep = runs.mass_sweep(scale, tuple(SWEEP_STYLE), out_dir=out_dir)
+    sweep = runs.mass_sweep(scale, tuple(SWEEP_STYLE), cache=cache)
     return {
         "test_epochs": curves["test_epochs"], "test_yr": curves["yr"], "test_fl": curves["fl"],
         "J_base": refs["J_base"], "J_opt": refs["J_opt"],

@@ -23,9 +23,9 @@ COLUMNS = (("yr", "Youla-$\\gamma$REN"), ("fl", "Residual-LSTM"))
 MASS_STYLE = ((("black"), 1.0), ("red", 0.9), ("grey", 0.8))   # (colour, alpha) per mass
 
 
-def compute(scale: str, out_dir: Path) -> dict:
+def compute(scale: str, cache: Path) -> dict:
     t0 = time.perf_counter()
-    out = runs.trajectories(scale, [key for key, _ in COLUMNS], out_dir)
+    out = runs.trajectories(scale, [key for key, _ in COLUMNS], cache)
     s = runs.settings(scale)
     return {**out, "wall_seconds": np.array(time.perf_counter() - t0),
             "config": dict(scale=scale, trajectory_episodes=s["trajectory_episodes"],

@@ -24,12 +24,12 @@ KEYS = ("yr", "lr", "nf", "fr")
 COLOURS = {"yr": WONG[2], "lr": WONG[6], "nf": WONG[5], "fr": "grey"}
 
 
-def compute(scale: str, out_dir: Path) -> dict:
+def compute(scale: str, cache: Path) -> dict:
     t0 = time.perf_counter()
     s = runs.settings(scale)
-    curves = runs.test_curves(scale, KEYS, out_dir)
+    curves = runs.test_curves(scale, KEYS, cache)
     refs = runs.test_references(scale)
-    long = runs.long_rollouts(scale, KEYS, out_dir)
+    long = runs.long_rollouts(scale, KEYS, cache)
     return {"test_epochs": curves["test_epochs"], **{f"test_{k}": curves[k] for k in KEYS},
             "J_base": refs["J_base"], "J_opt": refs["J_opt"],
             **{f"long_{k}": v for k, v in long.items()},

@@ -35,15 +35,15 @@ RATE_COLOURS = (WONG[1], WONG[3], WONG[5], WONG[6], WONG[7])   # the palette wit
 BEST_OF_LAST = 5
 
 
-def compute(scale: str, out_dir: Path) -> dict:
+def compute(scale: str, cache: Path) -> dict:
     t0 = time.perf_counter()
     s = runs.settings(scale)
     keys = [runs.bb_key(a, lr) for a in runs.BLACK_BOX for lr in s["bb_learning_rates"]]
-    curves = runs.test_curves(scale, ["yr"] + keys, out_dir)
+    curves = runs.test_curves(scale, ["yr"] + keys, cache)
     refs = runs.test_references(scale)
     skipped = {}
     for key in keys:
-        _, state = runs.trained(scale, key, out_dir)
+        _, state = runs.trained(scale, key, cache)
         skipped[key] = np.array(state.skipped, dtype=np.int64).reshape(-1, 2)
     return {"test_epochs": curves["test_epochs"], "test_yr": curves["yr"],
             **{f"test_{k}": curves[k] for k in keys},

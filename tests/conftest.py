@@ -35,3 +35,13 @@ settings.register_profile("explore", deadline=None, max_examples=500,
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 youla_ref.fast.configure()      # one BLAS thread, as the figure command runs
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    """Every test gets its own empty cache folder (``$YOULA_REF_CACHE``), so no test reads
+    or writes the user's cached results and training runs."""
+    monkeypatch.setenv("YOULA_REF_CACHE", str(tmp_path_factory.mktemp("cache")))

@@ -322,8 +322,8 @@ def test_run_writes_six_files_and_plot_only_rewrites_them(tmp_path):
     replot = tables.run("quick", tmp_path, plot_only=True)
     assert [p.name for p in replot] == names
     assert {p.name: p.read_text(encoding="utf-8") for p in replot} == contents
-    with pytest.raises(FileNotFoundError):
-        tables.run("quick", tmp_path / "empty", plot_only=True)
+    with pytest.raises(FileNotFoundError, match="python -m paper_figures tables"):
+        tables.run("quick", tmp_path, plot_only=True, cache=tmp_path / "empty")
 
 
 def test_main_writes_into_out(tmp_path, capsys):

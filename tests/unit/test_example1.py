@@ -98,11 +98,14 @@ def test_measurement_noise_variant():
 def test_figure_renders_and_replots_from_cache(tmp_path):
     from paper_figures import fig03_example1
 
-    written = fig03_example1.run("quick", tmp_path)
+    cache = tmp_path / "cache"
+    written = fig03_example1.run("quick", tmp_path, cache=cache)
     by_suffix = {p.suffix: p for p in written}
     assert set(by_suffix) == {".npz", ".pdf", ".png"}
+    assert by_suffix[".npz"].parent == cache / "figures"     # computed data: the cache
     for path in written:
-        assert path.parent == tmp_path and path.stat().st_size > 0
+        assert path.stat().st_size > 0
+    assert by_suffix[".pdf"].parent == by_suffix[".png"].parent == tmp_path
     assert by_suffix[".png"].stat().st_size < 300_000
 
     # --plot-only reads the cache: a doctored cache must change the picture.
@@ -112,15 +115,16 @@ def test_figure_renders_and_replots_from_cache(tmp_path):
     png_before = by_suffix[".png"].read_bytes()
     cached["x"] = np.zeros_like(cached["x"])
     np.savez(by_suffix[".npz"], **cached)
-    replotted = fig03_example1.run("quick", tmp_path, plot_only=True)
+    replotted = fig03_example1.run("quick", tmp_path, plot_only=True, cache=cache)
     assert [p.suffix for p in replotted] == [".pdf", ".png"]
     assert replotted[1].read_bytes() != png_before
 
 
 def test_plot_only_without_cache_fails_clearly(tmp_path):
     from paper_figures import fig03_example1
-    with pytest.raises(FileNotFoundError, match="without --plot-only"):
-        fig03_example1.run("quick", tmp_path, plot_only=True)
+    from paper_figures.common import MissingResults
+    with pytest.raises(MissingResults, match="make them with `python -m paper_figures fig3`"):
+        fig03_example1.run("quick", tmp_path, plot_only=True, cache=tmp_path / "empty")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -137,9 +141,46 @@ def test_cli_unknown_name_exits_2_and_lists_known(tmp_path):
 
 
 def test_cli_makes_fig03_alias(tmp_path):
-    result = _cli("fig03", "--scale", "quick", "--out", str(tmp_path))
+    cache = str(tmp_path / "cache")
+    result = _cli("fig03", "--scale", "quick", "--out", str(tmp_path), "--cache", cache)
     assert result.returncode == 0, result.stderr
     assert "[fig3]" in result.stdout and "done in" in result.stdout
     assert (tmp_path / "fig03_example1.pdf").stat().st_size > 0
-    result = _cli("fig3", "--plot-only", "--out", str(tmp_path))
+    result = _cli("fig3", "--plot-only", "--out", str(tmp_path), "--cache", cache)
     assert result.returncode == 0, result.stderr
+
+
+def test_cli_plot_only_without_results_is_one_line_naming_the_command(tmp_path):
+    result = _cli("fig10", "--plot-only", "--out", str(tmp_path), "--cache", str(tmp_path / "c"))
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "python -m paper_figures fig10 --scale quick" in lines[0]
+
+
+def test_cli_defaults_to_the_quick_scale_and_help_warns_of_paper_time():
+    result = _cli("--help")
+    assert result.returncode == 0
+    text = " ".join(result.stdout.split())
+    assert "(default: quick)" in text and "--scale paper trains as in the paper" in text
+    assert "8 h" in text
+
+
+def test_cartpole_runs_cli_documents_every_option():
+    from paper_figures import cartpole_runs
+    parser = cartpole_runs.command_line()
+    assert [a.dest for a in parser._actions if not a.help] == []
+    assert parser.get_default("scale") == "quick"       # paper training only on request
+
+
+def test_cache_folder_order(monkeypatch, tmp_path):
+    from paper_figures.common import cache_dir
+    monkeypatch.delenv("YOULA_REF_CACHE", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    assert cache_dir() == Path.home() / ".cache" / "youla-ref"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "xdg" / "youla-ref"
+    monkeypatch.setenv("YOULA_REF_CACHE", str(tmp_path / "mine"))
+    assert cache_dir() == tmp_path / "mine"
+    assert cache_dir(tmp_path / "given") == tmp_path / "given"
+    assert REPO not in cache_dir().parents
