@@ -24,7 +24,7 @@ from youla_ref.systems import example1
 
 NAME = "fig03_example1"
 
-# Spec 1.3, sizes in the authors' units (0.75 pt): 400 x 200 units = 300 x 150 pt.
+# The authors' figure size, in their units (0.75 pt): 400 x 200 units = 300 x 150 pt.
 SIZE_UNITS = (400, 200)
 LINE_WIDTH_UNITS = 1.5
 COLOURS = {2.0: WONG[3], 0.0: WONG[2]}  # w = 2 bluish green, w = 0 orange

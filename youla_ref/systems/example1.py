@@ -218,7 +218,8 @@ def youla_q_vjp(ytilde: np.ndarray, out_bar: np.ndarray, gain: float = Q_GAIN) -
 
 @dataclass(frozen=True)
 class MeasuredObserver:
-    """Spec 1.4 variant: xhat_{t+1} = 0.5 |y_t| + u_t with y = x + v, yhat = xhat."""
+    """Example 1 with a measured output (the d-tube tests): xhat_{t+1} = 0.5 |y_t| + u_t with
+    y = x + v, yhat = xhat."""
 
     C: np.ndarray = field(default_factory=_one, init=False, repr=False)
 
