@@ -254,7 +254,7 @@ def _check_full_state(seed, nx, nu, horizon, n_eta=0):
     rng = np.random.default_rng(seed + 1)
     B = 3
     x0 = rng.standard_normal((nx, B))
-    xhat0 = np.zeros((nx, B))                        # f(x_{-1}, .) := 0 (system-state-feedback)
+    xhat0 = np.zeros((nx, B))                        # f(x_{-1}, .) := 0 (the state-feedback system of Theorem 2)
     phi0 = rng.standard_normal((K.n_phi, B))
     W = 0.1 * rng.standard_normal((horizon, nx, B))
     V = np.zeros((horizon, nx, B))                   # y = x exactly

@@ -120,7 +120,8 @@ __all__ = ["Controller", "linear_controller", "certainty_equivalence_controller"
 
 
 # ---------------------------------------------------------------------------------
-# The controller K (eq. generic-ctrl): phi+ = f_K(phi, y [, eta]), u = h_K(phi, y [, eta])
+# The controller K (the form stated before Theorem 1):
+#     phi+ = f_K(phi, y [, eta]), u = h_K(phi, y [, eta])
 # ---------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
