@@ -28,6 +28,12 @@ NAME = "fig03_example1"
 SIZE_UNITS = (400, 200)
 LINE_WIDTH_UNITS = 1.5
 COLOURS = {2.0: WONG[3], 0.0: WONG[2]}  # w = 2 bluish green, w = 0 orange
+DESCRIPTION = (
+    "Fig. 3: plant state x of Example 1 from the initial conditions (x0, xhat0) = (-1, 0) "
+    "(solid) and (0, -1) (dashed), under the constant disturbances w = 2 (green) and "
+    "w = 0 (orange; the paper's caption calls it yellow). With w = 0 both converge; with "
+    "w = 2 one settles on a period-3 cycle and the other on a fixed point: the closed loop "
+    "is neither contracting nor Lipschitz.")
 
 
 def compute() -> dict[str, np.ndarray]:
@@ -52,7 +58,14 @@ def compute() -> dict[str, np.ndarray]:
 
 
 def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
-    """Draw Fig 3 from ``compute()``'s results and save it as PDF and PNG."""
+    """Draw Fig 3 from ``compute()``'s results and save it as PDF and PNG.
+
+    Two one-row legends sit in the two strips the trajectories leave free (above
+    x = 6.4 and below x = -9.4, the limits of the period-3 cycle): the colours
+    (the disturbance w) at the bottom, the line styles (the initial condition) at
+    the top, so that neither covers a line."""
+    from matplotlib.lines import Line2D
+
     fig, ax = new_figure(*SIZE_UNITS)
     n_samples = results["x"].shape[1]
     samples = np.arange(1, n_samples + 1)  # the authors' 1-based sample index
@@ -68,8 +81,16 @@ def plot(results: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
     ax.set_xlim(1, n_samples)
     ax.set_ylim(-14, 10)
     ax.grid(True)
-    ax.legend(loc="lower right")  # one entry per case: the solid line carries the label
-    return save_figure(fig, out_dir, NAME)
+    compact = dict(ncol=2, fontsize="small", frameon=False, borderaxespad=0.2,
+                   handlelength=1.8, columnspacing=1.2, borderpad=0.1)
+    colours = ax.legend(loc="lower right", **compact)   # one entry per w: the solid line
+    ax.add_artist(colours)
+    ics = results["ics"]
+    styles = [Line2D([], [], color="black", linewidth=line_width, linestyle=style,
+                     label=rf"$(x_0, \hat{{x}}_0) = ({x0:g}, {xh0:g})$")
+              for style, (x0, xh0) in zip(("-", "--"), ics)]
+    ax.legend(handles=styles, loc="upper right", **compact)
+    return save_figure(fig, out_dir, NAME, description=DESCRIPTION)
 
 
 def _compute(scale: str) -> dict[str, np.ndarray]:

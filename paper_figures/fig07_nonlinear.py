@@ -20,7 +20,8 @@ from youla_ref import fast, models, runs, train
 from youla_ref.systems import nonlinear as nl
 
 from .common import band, figure_main, figure_runner
-from .style import WONG, apply_style, figsize, save_figure, units
+from .style import (METHOD_COLOURS, REFERENCE_LINESTYLE, apply_style, figsize, save_figure,
+                    units)
 
 NAME = "fig07_nonlinear"
 
@@ -81,43 +82,73 @@ def _rollout(task, policy, theta, data, prepared: bool):
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    """Paper layout (single column): (a) on top, (b) as two stacked axes below."""
+    """Paper layout (single column): (a) on top, (b) as two stacked axes below.
+
+    Colours are the methods' (``style.METHOD_COLOURS``): Youla orange, Base purple.
+    Each legend sits where no data go: (a)'s where matplotlib finds the least overlap
+    (the centre right once the learning curve has dropped, the lower right while it has
+    not); (b)'s in the top right of u, above the +u_max line after the transient."""
     apply_style(font_size_units=12)
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     cfg = results["config"]
     J_base = float(results["J_base"])
+    youla, base = METHOD_COLOURS["youla"], METHOD_COLOURS["base"]
     fig = plt.figure(figsize=figsize(336, 420))
     grid = fig.add_gridspec(3, 1, height_ratios=[1.3, 0.8, 0.8])
     ax_a = fig.add_subplot(grid[0])
     x = results["test_epochs"] + 1                   # index of the test-cost array, 1-based
-    band(ax_a, x, results["test_cost"], WONG[3], label="Youla", linewidth=units(2))
-    ax_a.axhline(J_base, color=WONG[2], linestyle="--", linewidth=units(2), label="Base")
+    band(ax_a, x, results["test_cost"], youla, label="Youla", linewidth=units(2))
+    ax_a.axhline(J_base, color=base, linestyle=REFERENCE_LINESTYLE, linewidth=units(2),
+                 label="Base")
     ax_a.set_xlim(0, cfg["plot_epochs"])
     ax_a.set_ylim(0, 1.1 * J_base)
     ax_a.set_xlabel("Training epochs")
     ax_a.set_ylabel("Test cost")
     ax_a.set_title("(a) Test cost during training", fontsize="medium")
-    ax_a.legend(loc="upper right")
+    ax_a.legend(loc="best")
     ax_u = fig.add_subplot(grid[1])
     ax_x = fig.add_subplot(grid[2], sharex=ax_u)
     t = results["t"]
-    for key, colour in (("base", WONG[2]), ("youla", WONG[3])):     # base drawn first
+    for key, colour in (("base", base), ("youla", youla)):     # base drawn first
         ax_u.plot(t, results[f"u_{key}"], color=colour, alpha=0.3, linewidth=units(1))
         ax_x.plot(t, results[f"x2_{key}"], color=colour, alpha=0.3, linewidth=units(1))
     u_max = float(results["u_max"])
     for level in (u_max, -u_max):
-        ax_u.axhline(level, color="#8c564b", linestyle=":", linewidth=units(2))
+        ax_u.axhline(level, color=U_MAX_COLOUR, linestyle=":", linewidth=units(2))
     ax_u.set_ylabel("$u$")
     ax_u.tick_params(labelbottom=False)
     ax_u.set_title("(b) Trajectory rollouts of $u$ and $x_2$", fontsize="medium")
+    # (b)'s key: opaque handles for the faint (alpha 0.3) rollouts
+    key = [Line2D([], [], color=base, linewidth=units(2), label="Base"),
+           Line2D([], [], color=youla, linewidth=units(2), label="Youla (seed 0)"),
+           Line2D([], [], color=U_MAX_COLOUR, linestyle=":", linewidth=units(2),
+                  label=r"$\pm u_\mathrm{max}$")]
+    ax_u.legend(handles=key, loc="upper right", ncol=3, fontsize="small", frameon=False,
+                handlelength=1.4, columnspacing=0.9, handletextpad=0.4, borderaxespad=0.2)
     ax_x.set_ylabel("$x_2$")
     ax_x.set_xlabel("Time (s)")
     ax_x.set_xlim(0, 6)
-    return save_figure(fig, out_dir, NAME)
+    return save_figure(fig, out_dir, NAME, description=description(cfg))
 
 
-run = figure_runner(NAME, compute, plot)
+U_MAX_COLOUR = "#8c564b"     # the dotted soft limits +-u_max of (b)
+
+
+def description(cfg: dict) -> str:
+    """The figure's caption (PNG/PDF metadata), with our departure from the paper's figure."""
+    epochs, shown = cfg["epochs"], cfg["plot_epochs"]
+    return (f"Fig. 7 ({cfg['scale']} scale): economic cost on the nonlinear system. (a) Test "
+            f"cost during training of the Youla-REN, mean and min-max band over "
+            f"{cfg['seeds']} seeds, and the base controller's cost (dashed). (b) u and x2 of "
+            f"seed 0's trained Youla-REN and of the base controller on {FIG7B_BATCH} rollouts; "
+            f"dotted: the soft limits +-u_max. Departure from the paper: training runs "
+            f"{epochs} epochs but (a) shows epochs 0-{shown}, as the published figure does "
+            f"(the authors' plot stops at 2000 of 2500 epochs).")
+
+
+run = figure_runner(NAME, compute, plot, trains=True)
 
 
 def main(argv: list[str] | None = None) -> None:

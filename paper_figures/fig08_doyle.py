@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from youla_ref import loop as cl
-from youla_ref import fast, models, train
+from youla_ref import fast, models, train, tree
 from youla_ref.runs import Progress
 from youla_ref.systems import doyle
 
 from .common import band, figure_main, figure_runner, moving_average, running_average
-from .style import WONG, apply_style, figsize, save_figure, units
+from .style import (METHOD_COLOURS, REFERENCE_LINESTYLE, apply_style, figsize, save_figure,
+                    units)
 
 NAME = "fig08_doyle"
 
@@ -72,21 +73,66 @@ def compute(scale: str) -> dict:
     curve = lambda tk, arch, theta: running_average(                              # noqa: E731
         _rollout(tk, arch, theta, test.x0, test.W, test.V).g.mean(axis=-1))
     panels = {"youla": [], "residual": []}
+    panel_theta = {"youla": [], "residual": []}         # seed k's parameters, flattened
     for epoch in s["panel_epochs"]:
         for arch in panels:
             st = runs[arch]
-            theta = st.theta if epoch == st.epoch else st.checkpoints[epoch]
-            panels[arch].append(curve(task, arch, train.select_seed(theta, k)))
+            theta = train.select_seed(st.theta if epoch == st.epoch else st.checkpoints[epoch], k)
+            panels[arch].append(curve(task, arch, theta))
+            panel_theta[arch].append(tree.flatten(theta))
     return {
         "train_loss_youla": np.array(runs["youla"].train_loss),
         "train_loss_residual": np.array(runs["residual"].train_loss),
         "J_base": J_base, "J_opt": J_opt,
         "panel_youla": np.array(panels["youla"]), "panel_residual": np.array(panels["residual"]),
+        "panel_theta_youla": np.array(panel_theta["youla"]),
+        "panel_theta_residual": np.array(panel_theta["residual"]),
         "panel_base": curve(task, "youla", one_zero),
         "panel_opt": curve(task_opt, "youla", one_zero),
         "wall_seconds": np.array(time.perf_counter() - t0),
         "config": dict(scale=scale, **s),
     }
+
+
+PANEL_STRIDE = 10        # the committed copy keeps every 10th step of the (b) curves
+
+
+def reference(results: dict) -> dict:
+    """The committed copy of the paper-scale results (about 0.5 MB): the (b) curves at every
+    ``PANEL_STRIDE``-th step (and the last), the training losses in single precision, and
+    seed ``panel_seed``'s parameters at each panel epoch, from which :func:`reproduce`
+    recomputes the curves."""
+    T = results["panel_base"].shape[-1]
+    index = np.unique(np.r_[np.arange(0, T, PANEL_STRIDE), T - 1])
+    out = dict(results)
+    for key in ("panel_youla", "panel_residual", "panel_base", "panel_opt"):
+        out[key] = results[key][..., index]
+    for key in ("train_loss_youla", "train_loss_residual"):
+        out[key] = results[key].astype(np.float32)
+    out.update(panel_index=index, panel_length=np.array(T))
+    return out
+
+
+def reproduce(results: dict, epochs: tuple[int, ...] | None = None) -> list[tuple]:
+    """Recompute the (b) curves from the stored parameters of seed ``panel_seed``:
+    ``[(label, recomputed, stored), ...]`` for the panel ``epochs`` (default: all) of both
+    policies, at the stored steps (``panel_index`` of a :func:`reference` copy, else all)."""
+    cfg = results["config"]
+    task = doyle.task()
+    T = int(results.get("panel_length", results["panel_base"].shape[-1]))
+    index = results.get("panel_index", np.arange(T))
+    test = doyle.fig8b_test_draw(batch=cfg["test_batch"], horizon=T)
+    like = doyle.policy_model(np.random.default_rng(0))          # one model's tree shape
+    out = []
+    for i, epoch in enumerate(cfg["panel_epochs"]):
+        if epochs is not None and epoch not in epochs:
+            continue
+        for arch in ("youla", "residual"):
+            theta = tree.unflatten(like, results[f"panel_theta_{arch}"][i])
+            g = _rollout(task, arch, theta, test.x0, test.W, test.V).g.mean(axis=-1)
+            out.append((f"{arch}, epoch {epoch}", running_average(g)[index],
+                        results[f"panel_{arch}"][i]))
+    return out
 
 
 def _rollout(task, arch, theta, x0, W, V):
@@ -97,7 +143,9 @@ def _rollout(task, arch, theta, x0, W, V):
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    """Paper layout (single column): (a) above the three stacked panels of (b)."""
+    """Paper layout (single column): (a) above the three stacked panels of (b), and one
+    legend for all four panels below them (the same four lines in every panel; inside
+    (a) it covered the Residual band)."""
     apply_style(font_size_units=12)
     import matplotlib.pyplot as plt
 
@@ -108,29 +156,31 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     n = cfg["average"]
     epochs = np.arange(1, results["train_loss_youla"].shape[0] + 1)
     lw = units(2)
-    band(ax, epochs, moving_average(results["train_loss_youla"], n), WONG[2], "Youla",
+    youla, residual = METHOD_COLOURS["youla"], METHOD_COLOURS["residual"]
+    base, optimal = METHOD_COLOURS["base"], METHOD_COLOURS["lqg"]
+    dashed = REFERENCE_LINESTYLE
+    band(ax, epochs, moving_average(results["train_loss_youla"], n), youla, "Youla-REN",
          alpha=0.2, linewidth=lw)
-    band(ax, epochs, moving_average(results["train_loss_residual"], n), WONG[3], "Residual",
-         alpha=0.2, linewidth=lw)
-    ax.axhline(np.mean(results["J_base"]), color=WONG[4], linestyle="--", linewidth=lw,
+    band(ax, epochs, moving_average(results["train_loss_residual"], n), residual,
+         "Residual-REN", alpha=0.2, linewidth=lw)
+    ax.axhline(np.mean(results["J_base"]), color=base, linestyle=dashed, linewidth=lw,
                label="Base")
-    ax.axhline(np.mean(results["J_opt"]), color=WONG[1], linestyle="--", linewidth=lw,
-               label="Optimal")
+    ax.axhline(np.mean(results["J_opt"]), color=optimal, linestyle=dashed, linewidth=lw,
+               label="Optimal LQG")
     ax.set_yscale("log")
     ax.set_ylim(10 ** 3.5, 10 ** 5.5)
     ax.set_xlim(0, cfg["epochs"])
     ax.set_xlabel("Training epochs")
     ax.set_ylabel("Training cost")
     ax.set_title("(a) Mean training cost based on short-horizon rollouts", fontsize="small")
-    ax.legend(loc="upper right", ncol=2)
-    T = results["panel_base"].shape[0]
-    x = 3.0 * np.arange(T) / (T - 1)                     # test horizon / train horizon
+    T = int(results.get("panel_length", results["panel_base"].shape[0]))
+    x = 3.0 * results.get("panel_index", np.arange(T)) / (T - 1)   # test / train horizon
     axes = [fig.add_subplot(grid[1 + i]) for i in range(3)]
     for i, (axb, epoch) in enumerate(zip(axes, cfg["panel_epochs"])):
-        axb.plot(x, results["panel_youla"][i], color=WONG[2], linewidth=lw)
-        axb.plot(x, results["panel_residual"][i], color=WONG[3], linewidth=lw)
-        axb.plot(x, results["panel_base"], color=WONG[4], linestyle="--", linewidth=lw)
-        axb.plot(x, results["panel_opt"], color=WONG[1], linestyle="--", linewidth=lw)
+        axb.plot(x, results["panel_youla"][i], color=youla, linewidth=lw)
+        axb.plot(x, results["panel_residual"][i], color=residual, linewidth=lw)
+        axb.plot(x, results["panel_base"], color=base, linestyle=dashed, linewidth=lw)
+        axb.plot(x, results["panel_opt"], color=optimal, linestyle=dashed, linewidth=lw)
         axb.set_yscale("log")
         axb.set_ylim(10 ** 3.5, 10 ** 4.5)
         axb.set_xlim(0, 3)
@@ -143,10 +193,24 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
             axb.tick_params(labelbottom=False)
     axes[1].set_ylabel("Time-averaged test cost")
     axes[-1].set_xlabel("Test horizon/Train horizon")
-    return save_figure(fig, out_dir, NAME)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, frameon=False,
+               fontsize="small", handlelength=1.6, columnspacing=1.0, handletextpad=0.4)
+    return save_figure(fig, out_dir, NAME, description=description(cfg))
 
 
-run = figure_runner(NAME, compute, plot)
+def description(cfg: dict) -> str:
+    """The figure's caption (PNG/PDF metadata)."""
+    return (f"Fig. 8 ({cfg['scale']} scale): Doyle's LQG example. (a) Moving-average "
+            f"({cfg['average']} epochs) training cost of the Youla-REN (orange) and the "
+            f"Residual-REN (green), mean and min-max band over {cfg['seeds']} seeds, with the "
+            f"base (purple, dashed) and optimal LQG (blue, dashed) costs. (b) Running "
+            f"time-averaged test cost over 3 episodes of seed {cfg['panel_seed']}'s policies "
+            f"after {', '.join(str(e) for e in cfg['panel_epochs'])} training epochs. One "
+            f"legend for all panels.")
+
+
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

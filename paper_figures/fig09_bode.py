@@ -6,8 +6,9 @@ grows, with the scaled "inverse filters" in orange: the ZOH discretisation of th
 zero/pole/gain model zeros -50 (x4), poles -3 (x4), gain nu, divided by 100 in (a)
 (nu = 5e-4) and by 10 in (b) (nu = 1e-2), as in the authors' code (docs/experiments.md; the
 paper's caption does not mention the scaling, ours does). Magnitude in dB against
-frequency in Hz; the discrete responses stop at the Nyquist frequency 25 Hz (black
-line). No training and no randomness: ``--scale`` changes nothing.
+frequency in Hz, up to the Nyquist frequency 25 Hz, where the discrete responses stop.
+The masses go to 0.36 kg, beyond the paper's 0.35 kg (the authors' code; the caption
+says so). No training and no randomness: ``--scale`` changes nothing.
 
     python -m paper_figures fig9 [--scale quick|paper] [--plot-only]
 """
@@ -27,18 +28,22 @@ NAME = "fig09_bode"
 
 # the authors' code: 20 masses up to 0.36 (not 0.35; 0.2 is not on this grid)
 MASSES = np.linspace(0.14, 0.36, 20)
-F_MIN_HZ, F_MAX_HZ = 5e-3, 100.0        # the requested x-range
 NYQUIST_HZ = 0.5 / cartpole.DT          # 25 Hz: where the discrete responses end
+# the x-range: up to Nyquist (the authors' plot went on to an empty 100 Hz)
+F_MIN_HZ, F_MAX_HZ = 5e-3, NYQUIST_HZ
 # Log grid fine enough for the sharpest resonance (m_p = 0.36, pole radius 0.99988:
 # half-power width ~0.55 % of 0.35 Hz); 4000 points over 3.7 decades step 0.21 %.
 N_FREQ = 4000
 
 CAPTION = (
-    "Bode magnitude plots for the discrete-time linear cart-pole under the base LQG "
+    "Fig. 9: Bode magnitude plots for the discrete-time linear cart-pole under the base LQG "
     "controller, for 20 pole masses m_p from 0.14 to 0.36 kg (grey darkens as m_p "
-    "increases): (a) utilde -> ytilde, (b) utilde -> y. Orange: the ZOH-discretised "
-    "inverse weighting filter nu (s + 50)^4 / (s + 3)^4, scaled by 1/100 in (a) "
-    "(nu = 5e-4) and by 1/10 in (b) (nu = 1e-2). Black: the Nyquist frequency.")
+    "increases; the bar on the right): (a) utilde -> ytilde, (b) utilde -> y. Orange: the "
+    "ZOH-discretised inverse weighting filter nu (s + 50)^4 / (s + 3)^4, scaled by 1/100 in "
+    "(a) (nu = 5e-4) and by 1/10 in (b) (nu = 1e-2). The frequency axis ends at the Nyquist "
+    "frequency, 25 Hz. Departures from the paper's figure, as in the authors' code: the 20 "
+    "masses are evenly spaced up to 0.36 kg, just beyond the paper's range [0.14, 0.35] kg, "
+    "and the inverse filters are scaled (the paper's caption does not say so).")
 
 
 def grey_levels(n: int = MASSES.size) -> np.ndarray:
@@ -75,43 +80,66 @@ def compute(scale: str) -> dict:
 
 
 def _inverse_label(panel: str) -> str:
+    """The text beside panel ``panel``'s orange curve: its nu and its scaling."""
     gain, divisor = loopshaping.INVERSE_FILTER_DIVISORS[panel]
     nu = {5e-4: r"5\times 10^{-4}", 1e-2: r"10^{-2}"}.get(gain, f"{gain:g}")
-    return rf"({panel}) ZOH of $\mathcal{{W}}_2^{{-1}}$, $\nu = {nu}$, scaled by $1/{divisor:g}$"
+    return rf"$\nu = {nu}$, scaled by $1/{divisor:g}$"
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    """Paper layout: the two panels side by side (each 0.46 of the line width), one
-    legend below them."""
+    """Paper layout: the two panels side by side (each 0.46 of the line width), a grey
+    scale bar of the masses on the right, the key of the orange curves below.
+
+    The x axis ends at the Nyquist frequency (25 Hz), where the discrete responses
+    end; a grey bar (one shade per mass) replaces two legend entries for the lightest
+    and darkest curves; one legend entry covers both orange curves, each panel saying
+    its nu and scaling beside its curve."""
     apply_style(font_size_units=11)
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import BoundaryNorm, ListedColormap
     from matplotlib.ticker import AutoMinorLocator
 
     f, grey, masses = results["freqs_hz"], results["grey"], results["masses"]
+    nyquist = float(results["config"]["nyquist_hz"])
     lw = units(2)
     fig, axes = plt.subplots(1, 2, figsize=figsize(700, 300))
     panels = (("a", results["Gd_db"], r"(a) $\tilde{u} \mapsto \tilde{y}$"),
               ("b", results["G_db"], r"(b) $\tilde{u} \mapsto y$"))
-    handles = {}
     for i, (ax, (panel, curves, title)) in enumerate(zip(axes, panels)):
         for k in range(curves.shape[0]):
-            (line,) = ax.semilogx(f, curves[k], color=(grey[k],) * 3, linewidth=lw)
-            if k in (0, curves.shape[0] - 1):
-                handles.setdefault(rf"$m_p = {masses[k]:.2f}$ kg", line)
-        (line,) = ax.semilogx(f, results["inverse_db"][i], color=WONG[2], linewidth=lw)
-        handles[_inverse_label(panel)] = line
-        ax.axvline(results["config"]["nyquist_hz"], color="black", linewidth=lw)
+            ax.semilogx(f, curves[k], color=(grey[k],) * 3, linewidth=lw)
+        inverse = results["inverse_db"][i]
+        # orange: the paper's caption calls the inverse filters "yellow"
+        (filter_line,) = ax.semilogx(f, inverse, color=WONG[2], linewidth=lw)
+        # nu and scaling just below the flat low-frequency part of the orange curve
+        ax.text(1.4 * f[0], inverse[0] - 3, _inverse_label(panel).replace(", ", ",\n"),
+                ha="left", va="top", fontsize="small")
         ax.set_xlim(*results["config"]["x_range_hz"])
         ax.yaxis.set_minor_locator(AutoMinorLocator())
         ax.grid(True, which="major")
         ax.grid(True, which="minor", alpha=0.05)
-        ax.tick_params(which="both", labelcolor=(0.4, 0.4, 0.4))
-        ax.set_xlabel("Frequency (Hz)")
+        ax.set_xlabel(f"Frequency (Hz), up to Nyquist ({nyquist:g} Hz)")
         ax.set_ylabel("Magnitude (dB)")
         ax.set_title(title)
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=2,
-               fontsize="small", frameon=False)
-    return save_figure(fig, out_dir, NAME)
+    # one shade per mass, in the drawing order (light = lightest mass)
+    edges = np.concatenate([[1.5 * masses[0] - 0.5 * masses[1]],
+                            0.5 * (masses[1:] + masses[:-1]),
+                            [1.5 * masses[-1] - 0.5 * masses[-2]]])
+    shades = ScalarMappable(norm=BoundaryNorm(edges, grey.size),
+                            cmap=ListedColormap([(g,) * 3 for g in grey]))
+    bar = fig.colorbar(shades, ax=list(axes), location="right", fraction=0.025, pad=0.01,
+                       ticks=MASS_TICKS + [float(masses[-1])])
+    bar.ax.set_yticklabels([f"{m:g}" for m in MASS_TICKS] + [f"{masses[-1]:.2f}"])
+    bar.ax.minorticks_off()
+    bar.set_label("Pole mass $m_p$ (kg)")
+    fig.legend([filter_line], [r"Inverse weighting filter: ZOH of $\mathcal{W}_2^{-1}$, scaled"
+                               r" ($\nu$ and scaling beside each curve)"],
+               loc="outside lower center", frameon=False, fontsize="small")
+    return save_figure(fig, out_dir, NAME, description=CAPTION)
+
+
+MASS_TICKS = [0.14, 0.2, 0.25, 0.3]     # and the heaviest mass, 0.36 kg
 
 
 run = figure_runner(NAME, compute, plot, per_scale=False)

@@ -7,7 +7,8 @@ training horizons. (c) Long-horizon (8 training horizons) test cost against the 
 mass for Youla-γREN, Residual-LSTM and the four reference controllers
 (``cartpole.REFERENCES``; the six that the figure plots; the sweep of
 docs/experiments.md also lists the three ablations, which no figure shows), all
-masses batched (in blocks of whole masses).
+masses batched (in blocks of whole masses). (a) and (b) have log cost axes (ours; on the
+paper's linear axes the LQG line lies on the axis), and one legend serves all panels.
 
 The models are the shared cart-pole runs (:mod:`paper_figures.cartpole_runs`), trained
 or resumed here if needed.
@@ -22,22 +23,28 @@ from pathlib import Path
 import numpy as np
 
 from . import cartpole_runs as runs
+from .cartpole_runs import BEST_SEED
 from .common import band, figure_main, figure_runner
-from .style import WONG, apply_style, figsize, save_figure, units
+from .style import (CARTPOLE_FONT_SIZE_UNITS, CARTPOLE_FULL_WIDTH_UNITS, METHOD_COLOURS,
+                    REFERENCE_LINESTYLE, apply_style, figsize, save_figure, units)
 
 NAME = "fig10_cartpole"
 LQG_LABEL = "LQG (known $m_p$)"
-SWEEP_STYLE = {     # panel (c): the six plotted controllers
-    "yr": dict(color=WONG[2], label="Youla-$\\gamma$REN"),
-    "fl": dict(color=WONG[3], label="Residual-LSTM"),
-    "base": dict(color=WONG[4], linestyle="--", label="Base"),
-    "tv_lqg": dict(color=WONG[1], linestyle="--", label=LQG_LABEL),
-    "lti_lqg_known": dict(color="purple", linestyle="--", alpha=0.8,
+C = METHOD_COLOURS
+SWEEP_STYLE = {     # panel (c): the six plotted controllers; (a) and (b) use the first four
+    "yr": dict(color=C["youla"], label="Youla-$\\gamma$REN"),
+    "fl": dict(color=C["residual"], label="Residual-LSTM"),
+    "base": dict(color=C["base"], linestyle=REFERENCE_LINESTYLE, label="Base"),
+    "tv_lqg": dict(color=C["lqg"], linestyle=REFERENCE_LINESTYLE, label=LQG_LABEL),
+    "lti_lqg_known": dict(color=C["lti_lqg_known"], linestyle=REFERENCE_LINESTYLE, alpha=0.8,
                           label="LTI LQG (known $m_p$)"),
-    "lti_lqg_nominal": dict(color=(0.64, 0.64, 0.64), linestyle="--",
+    "lti_lqg_nominal": dict(color=C["lti_lqg_nominal"], linestyle=REFERENCE_LINESTYLE,
                             label="LTI LQG (nominal $m_p$)"),
 }
 Y_TOP_C = 10 ** 4.5
+# the labelled masses of (c), the range ends 0.14 and 0.35 kg included; the vertical
+# grid lines are these ticks (the logit axis spaces them unevenly, stretching both ends)
+MASS_TICKS = (0.14, 0.15, 0.2, 0.25, 0.3, 0.34, 0.35)
 
 
 def compute(scale: str, cache: Path) -> dict:
@@ -72,45 +79,58 @@ def horizon_axis(n_steps: int, n_horizons: float) -> np.ndarray:
 
 
 def reference_lines(ax, J_base: float, J_opt: float) -> None:
-    ax.axhline(J_base, color=WONG[4], linestyle="--", linewidth=units(2), label="Base")
-    ax.axhline(J_opt, color=WONG[1], linestyle="--", linewidth=units(2), label=LQG_LABEL)
+    for key, level in (("base", J_base), ("tv_lqg", J_opt)):
+        style = SWEEP_STYLE[key]
+        ax.axhline(level, color=style["color"], linestyle=style["linestyle"],
+                   linewidth=units(2), label=style["label"])
+
+
+def cost_limits(J_base: float, lowest: float) -> tuple[float, float]:
+    """Log y-limits of (a) and (b): from half the lowest LQG cost to 1.2 J_base, so the
+    LQG line, two orders of magnitude below the base, stands clear of the axis."""
+    return 0.5 * lowest, 1.2 * J_base
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    """Paper layout: (a), (b), (c) side by side, widths 0.27 : 0.27 : 0.44 (docs/experiments.md)."""
-    apply_style(font_size_units=19)
+    """Paper layout: (a), (b), (c) side by side, widths 0.27 : 0.27 : 0.44
+    (docs/experiments.md), one legend for the three panels below them."""
+    apply_style(font_size_units=CARTPOLE_FONT_SIZE_UNITS)
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import FixedLocator, NullFormatter
+    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator
 
     cfg = results["config"]
     J_base, J_opt = float(results["J_base"]), float(results["J_opt"])
-    fig = plt.figure(figsize=figsize(1500, 470))
+    fig = plt.figure(figsize=figsize(CARTPOLE_FULL_WIDTH_UNITS, 470))
+    # room between (a) and (b), so that (a)'s last x tick and (b)'s first stay apart
+    fig.get_layout_engine().set(wspace=0.05)
     grid = fig.add_gridspec(1, 3, width_ratios=[0.27, 0.27, 0.44])
     ax_a, ax_b, ax_c = (fig.add_subplot(grid[i]) for i in range(3))
-    ylim = (-4.0, 1.2 * J_base)
+    ylim = cost_limits(J_base, min(J_opt, float(np.min(results["long_tv_lqg"]))))
     # (a) training curves
     x = epochs_axis(results["test_epochs"])
-    band(ax_a, x, results["test_yr"], WONG[2], label="Youla-$\\gamma$REN", linewidth=units(2))
-    band(ax_a, x, results["test_fl"], WONG[3], label="Residual-LSTM", linewidth=units(2))
+    band(ax_a, x, results["test_yr"], SWEEP_STYLE["yr"]["color"],
+         label=SWEEP_STYLE["yr"]["label"], linewidth=units(2))
+    band(ax_a, x, results["test_fl"], SWEEP_STYLE["fl"]["color"],
+         label=SWEEP_STYLE["fl"]["label"], linewidth=units(2))
     reference_lines(ax_a, J_base, J_opt)
     ax_a.set_xlim(0, cfg["epochs"])
+    ax_a.set_yscale("log")
     ax_a.set_ylim(*ylim)
     ax_a.xaxis.set_major_locator(plt.MaxNLocator(4))
     ax_a.set_xlabel("Training epochs")
     ax_a.set_ylabel("Time-averaged test cost")
-    ax_a.set_title("(a) Training curves", fontsize="medium")
+    ax_a.set_title("(a) Training curves")
     # (b) long rollouts of the seed-2 models
     n_h = cfg["long_episodes"]
-    for key, style in (("yr", SWEEP_STYLE["yr"]), ("fl", SWEEP_STYLE["fl"]),
-                       ("base", SWEEP_STYLE["base"]), ("tv_lqg", SWEEP_STYLE["tv_lqg"])):
+    for key in ("yr", "fl", "base", "tv_lqg"):
         y = results[f"long_{key}"]
-        ax_b.plot(horizon_axis(len(y), n_h), y, linewidth=units(2), **style)
+        ax_b.plot(horizon_axis(len(y), n_h), y, linewidth=units(2), **SWEEP_STYLE[key])
     ax_b.set_xlim(0, n_h)
+    ax_b.set_yscale("log")
     ax_b.set_ylim(*ylim)
-    ax_b.tick_params(labelleft=False)
+    ax_b.tick_params(which="both", labelleft=False)
     ax_b.set_xlabel("Test horizon/Train horizon")
-    ax_b.set_title("(b) Test cost rollouts", fontsize="medium")
-    ax_b.legend(loc="upper right")
+    ax_b.set_title("(b) Test cost rollouts")
     # (c) mass sweep, normalised mass on a logit axis, log cost
     m = results["sweep_m_p"]
     xn = normalised_mass(m)
@@ -118,32 +138,42 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
         ax_c.plot(xn, clipped(results[f"sweep_{key}"], Y_TOP_C), linewidth=units(2), **style)
     ax_c.set_xscale("logit")
     ax_c.set_yscale("log")
-    majors = normalised_mass(np.array([0.15, 0.2, 0.34]))
-    ax_c.xaxis.set_major_locator(FixedLocator(majors))
-    ax_c.set_xticklabels(["0.15", "0.2", "0.34"])
-    ax_c.xaxis.set_minor_locator(FixedLocator(minor_ticks(majors, 4)))
+    ax_c.xaxis.set_major_locator(FixedLocator(normalised_mass(np.array(MASS_TICKS))))
+    ax_c.set_xticklabels([f"{t:g}" for t in MASS_TICKS])
+    ax_c.xaxis.set_minor_locator(NullLocator())
     ax_c.xaxis.set_minor_formatter(NullFormatter())
-    ax_c.grid(True, which="minor")
+    ax_c.grid(True, which="major", axis="x")
     ax_c.set_xlim(xn.min(), xn.max())
     ax_c.set_ylim(0.6, Y_TOP_C)
-    ax_c.set_xlabel("Pole mass $m_p$ (kg)")
+    ax_c.set_xlabel("Pole mass $m_p$ (kg), axis stretched at both ends")
     ax_c.set_ylabel("Test cost")
-    ax_c.set_title(f"(c) Sensitivity to model uncertainty ({cfg['sweep_episodes']}$\\times$ horizon)",
-                   fontsize="medium")
-    ax_c.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=2, frameon=False)
+    ax_c.set_title("(c) Sensitivity to model uncertainty "
+                   f"({cfg['sweep_episodes']}$\\times$ horizon)")
     ax_c.yaxis.set_minor_locator(plt.NullLocator())
-    return save_figure(fig, out_dir, NAME)
+    # one legend for all three panels: (a) and (b) draw the first four entries
+    handles, labels = ax_c.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), frameon=False)
+    return save_figure(fig, out_dir, NAME, description=description(cfg))
+
+
+def description(cfg: dict) -> str:
+    """The figure's caption (PNG/PDF metadata), with our departures from the paper's figure."""
+    n_test = cfg["test_horizon"] / cfg["episode"]
+    return (f"Fig. 10 ({cfg['scale']} scale): cart-pole test costs. (a) Test cost during "
+            f"training (test horizon {n_test:g} x the training horizon), mean and min-max "
+            f"band over seeds "
+            f"{', '.join(str(k) for k in cfg['seeds'])}; (b) running time-averaged test cost "
+            f"of the seed-{BEST_SEED} policies over {cfg['long_episodes']} x the training horizon; "
+            f"(c) test cost over {cfg['sweep_episodes']} x the training horizon against the pole "
+            f"mass, 0.14 to 0.35 kg. Departures from the paper's figure: the cost axes of (a) "
+            f"and (b) are logarithmic (ours: the paper's linear axes flatten the LQG line onto "
+            f"the axis); (c)'s mass axis is the authors' logit of (m_p - 0.135)/0.22, which "
+            f"stretches both ends of the range, where the swept masses cluster.")
 
 
 def normalised_mass(m: np.ndarray) -> np.ndarray:
     """(m_p - 0.135) / (0.355 - 0.135): the logit x-axis of Fig 10c."""
     return (np.asarray(m) - 0.135) / (0.355 - 0.135)
-
-
-def minor_ticks(majors: np.ndarray, intervals: int) -> np.ndarray:
-    """``intervals`` equal intervals between consecutive major ticks (linear spacing)."""
-    return np.concatenate([np.linspace(a, b, intervals + 1)[1:-1]
-                           for a, b in zip(majors[:-1], majors[1:])])
 
 
 def clipped(y: np.ndarray, top: float) -> np.ndarray:
@@ -152,7 +182,7 @@ def clipped(y: np.ndarray, top: float) -> np.ndarray:
     return np.where(np.isfinite(y), np.minimum(y, 10 * top), 10 * top)
 
 
-run = figure_runner(NAME, compute, plot)
+run = figure_runner(NAME, compute, plot, trains=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -16,7 +16,8 @@ import numpy as np
 from . import cartpole_runs as runs
 from .common import figure_main, figure_runner
 from .fig10_cartpole import horizon_axis
-from .style import apply_style, figsize, save_figure, units
+from .style import (CARTPOLE_COLUMN_WIDTH_UNITS, CARTPOLE_FONT_SIZE_UNITS, apply_style,
+                    figsize, save_figure, units)
 
 NAME = "fig11_trajectories"
 COLUMNS = (("yr", "Youla-$\\gamma$REN"), ("fl", "Residual-LSTM"))
@@ -33,12 +34,19 @@ def compute(scale: str, cache: Path) -> dict:
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    apply_style(font_size_units=19)
+    """Two columns (Youla-γREN | Residual-LSTM), x_c above u, the shared x label and the
+    legend of the masses below. Text at the cart-pole figures' one size
+    (``style.CARTPOLE_FONT_SIZE_UNITS``), on a figure wide enough
+    (``style.CARTPOLE_COLUMN_WIDTH_UNITS``) to print it at Fig 10's size."""
+    apply_style(font_size_units=CARTPOLE_FONT_SIZE_UNITS)
     import matplotlib.pyplot as plt
 
     cfg = results["config"]
-    fig = plt.figure(figsize=figsize(550, 370))
-    grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.5])
+    width = CARTPOLE_COLUMN_WIDTH_UNITS
+    fig = plt.figure(figsize=figsize(width, width * 370 / 550))   # the authors' 550 x 370 shape
+    # room between the columns: the left's last x tick and the right's first stay apart
+    fig.get_layout_engine().set(wspace=0.08)
+    grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.32])
     xc_lim = 0.75 * results["xc_base"].max()     # max over samples and times (as the authors do)
     u_lim = 0.4 * results["u_base"].max()
     n_h = cfg["trajectory_episodes"]
@@ -53,7 +61,7 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
             ax_u.plot(x, results[f"u_{key}"][:, b], **kw)
             if j == 0:
                 handles.append(line)
-        ax_x.set_title(title, fontweight="normal", fontsize="medium")
+        ax_x.set_title(title, fontweight="normal")
         ax_x.set_ylim(-xc_lim, xc_lim)
         ax_u.set_ylim(-u_lim, u_lim)
         ax_x.set_xlim(0, n_h)
@@ -70,16 +78,30 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     foot.axis("off")
     foot.text(0.5, 1.0, "Test horizon/Train horizon", ha="center", va="top",
               transform=foot.transAxes)
-    legend = foot.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.45),
+    legend = foot.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.6),
                          ncol=3, frameon=False,
-                         handlelength=1.2, columnspacing=0.8, handletextpad=0.4,
-                         fontsize="small")
+                         handlelength=1.2, columnspacing=1.2, handletextpad=0.4)
     for line in legend.get_lines():
         line.set_linewidth(units(3))
-    return save_figure(fig, out_dir, NAME)
+        line.set_alpha(1.0)
+    return save_figure(fig, out_dir, NAME, description=description(results))
 
 
-run = figure_runner(NAME, compute, plot)
+def description(results: dict) -> str:
+    """The figure's caption (PNG/PDF metadata), saying which masses it shows and why."""
+    cfg = results["config"]
+    masses = ", ".join(f"{m:g}" for m in results["m_p"])
+    return (f"Fig. 11 ({cfg['scale']} scale): cart-pole rollouts of the seed-2 Youla-gammaREN "
+            f"(left) and Residual-LSTM (right) from the same initial state x0 = x0_max, over "
+            f"{cfg['trajectory_episodes']} x the training horizon: cart position x_c (top) and "
+            f"control u (bottom) for the pole masses m_p = {masses} kg. Departure from the "
+            f"paper's figure (docs/experiments.md): the paper shows the nominal mass and the "
+            f"two end points of the range [0.14, 0.35] kg; the end masses drawn here lie just "
+            f"inside the range. The y-limits come from the base controller's (unplotted) "
+            f"rollout.")
+
+
+run = figure_runner(NAME, compute, plot, trains=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,7 +26,8 @@ import numpy as np
 from . import cartpole_runs as runs
 from .common import band, figure_main, figure_runner
 from .fig10_cartpole import LQG_LABEL, epochs_axis, reference_lines
-from .style import WONG, apply_style, figsize, save_figure, units
+from .style import (CARTPOLE_FONT_SIZE_UNITS, METHOD_COLOURS, WONG, apply_style, figsize,
+                    save_figure, units)
 
 NAME = "fig13_blackbox"
 NOTICE = "reconstruction: no reference code exists; architecture and sweep chosen by us"
@@ -64,7 +65,7 @@ def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
-    apply_style(font_size_units=19)
+    apply_style(font_size_units=CARTPOLE_FONT_SIZE_UNITS)
     import matplotlib.pyplot as plt
 
     cfg = results["config"]
@@ -94,7 +95,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
         y = results[f"test_{runs.bb_key(arch, rate)}"][:, s_best]
         ax.plot(x, np.where(np.isfinite(y), np.minimum(y, top), top), color=colour,
                 linewidth=units(2.5), label="best run")
-        band(ax, x, results["test_yr"], WONG[2], label="Youla-$\\gamma$REN", linewidth=units(2))
+        band(ax, x, results["test_yr"], METHOD_COLOURS["youla"], label="Youla-$\\gamma$REN",
+             linewidth=units(2))
         reference_lines(ax, J_base, J_opt)
         ax.set_yscale("log")
         ax.set_ylim(*Y_LIMITS)
@@ -115,7 +117,7 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     return save_figure(fig, out_dir, NAME, description=f"Fig. 13 ({NOTICE})")
 
 
-run = figure_runner(NAME, compute, plot)
+run = figure_runner(NAME, compute, plot, trains=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,7 +1,8 @@
 """The one plotting style shared by every paper figure (plot conventions: docs/experiments.md).
 
 - Colours: the Wong palette, 1-based as in the authors' code: ``WONG[3]`` is
-  bluish green. ``wong(i)`` is the same as a function.
+  bluish green. ``wong(i)`` is the same as a function. ``METHOD_COLOURS`` gives
+  every method (Youla, Residual, Base, LQG, ...) one colour, used by every figure.
 - Fonts: Computer-Modern-like serif text and mathematics through matplotlib's
   mathtext (``mathtext.fontset = 'cm'``); no LaTeX installation is needed.
 - Sizes: the authors give figure sizes, font sizes and line widths in units of
@@ -29,7 +30,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 logging.getLogger("fontTools.ttLib.tables._h_e_a_d").setLevel(logging.ERROR)
 
 __all__ = [
-    "WONG", "wong", "UNIT_PT", "units", "figsize", "FONT_SIZE_UNITS",
+    "WONG", "wong", "METHOD_COLOURS", "REFERENCE_LINESTYLE",
+    "CARTPOLE_FONT_SIZE_UNITS", "CARTPOLE_FULL_WIDTH_UNITS", "CARTPOLE_COLUMN_WIDTH_UNITS",
+    "UNIT_PT", "units", "figsize", "FONT_SIZE_UNITS",
     "apply_style", "new_figure", "save_figure", "PNG_DPI",
 ]
 
@@ -55,6 +58,35 @@ def wong(i: int) -> tuple[float, float, float]:
         raise KeyError(f"Wong palette index must be 1..7, got {i!r}")
     return WONG[i]
 
+
+# One colour per method, the same in every figure (docs/experiments.md, "Plot
+# conventions"): a reader who learns "Youla is orange" in one figure can rely on it in
+# all of them. Every Youla policy (Youla-REN, Youla-gammaREN) is orange and every
+# Residual policy (Residual-REN, Residual-LSTM, Residual-gammaREN) bluish green; the
+# base controller and the (optimal or time-varying) LQG are drawn dashed
+# (REFERENCE_LINESTYLE). The ablation variants of Fig 12 and the LTI LQGs of Fig 10c
+# get colours that no other method uses; the vermillion WONG[6] and the yellow WONG[7]
+# are left out, too close to the orange of Youla.
+METHOD_COLOURS: dict[str, tuple[float, float, float]] = {
+    "youla": WONG[2],                  # orange
+    "residual": WONG[3],               # bluish green
+    "base": WONG[4],                   # reddish purple, dashed
+    "lqg": WONG[1],                    # blue, dashed: optimal / time-varying LQG
+    "youla_linear": (0.0, 0.0, 0.0),   # black (Fig 12)
+    "youla_no_filter": WONG[5],        # sky blue (Fig 12)
+    "lti_lqg_known": (0.5, 0.0, 0.5),      # purple, dashed (Fig 10c)
+    "lti_lqg_nominal": (0.64, 0.64, 0.64),  # grey, dashed (Fig 10c)
+}
+REFERENCE_LINESTYLE = "--"             # base controller and LQG references
+
+# The cart-pole figures (Figs 10-13) share one text size, the authors' 19 units
+# (14.25 pt), for every text element (no "small" or "medium" inside them). Fig 10 is
+# the full-width composite: 1500 units print at the full text width (516 pt), a
+# scale of 0.459. A figure printed at the column width (252 pt) prints its text at
+# the same size as Fig 10's when it is CARTPOLE_COLUMN_WIDTH_UNITS wide.
+CARTPOLE_FONT_SIZE_UNITS = 19.0
+CARTPOLE_FULL_WIDTH_UNITS = 1500.0
+CARTPOLE_COLUMN_WIDTH_UNITS = round(CARTPOLE_FULL_WIDTH_UNITS * 252 / 516)   # 733
 
 UNIT_PT = 0.75  # one of the authors' figure units, in points (docs/experiments.md)
 POINTS_PER_INCH = 72.0

@@ -2,6 +2,8 @@
 a tiny scale (train, save, re-plot from the cache), and Fig 9's curves."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -51,6 +53,41 @@ def test_figure_trains_saves_and_replots(module, tiny, tmp_path, monkeypatch):
             assert np.all(np.isfinite(value)), key
     replot = module.run("quick", tmp_path, plot_only=True)
     assert [p.suffix for p in replot] == [".pdf", ".png"]
+    # the caption, in the PNG's metadata; Fig 7 says that (a) shows fewer epochs than trained
+    from PIL import Image   # matplotlib's own dependency
+    caption = Image.open(replot[1]).info["Description"]
+    assert caption.startswith(f"Fig. {module.NAME[3:5].lstrip('0')} (quick scale)")
+    if module is fig07_nonlinear:
+        assert "Departure from the paper" in caption and "epochs 0-4" in caption
+
+
+def test_every_method_has_one_colour_in_every_figure():
+    """docs/experiments.md, plot conventions: the figures take the methods' colours from
+    style.METHOD_COLOURS."""
+    from paper_figures import fig10_cartpole, fig12_ablation, style
+    C = style.METHOD_COLOURS
+    assert len(set(C.values())) == len(C)                        # no two methods share one
+    assert fig10_cartpole.SWEEP_STYLE["yr"]["color"] == fig12_ablation.COLOURS["yr"] == C["youla"]
+    assert (fig10_cartpole.SWEEP_STYLE["fl"]["color"] == fig12_ablation.COLOURS["fr"]
+            == C["residual"])
+    assert fig10_cartpole.SWEEP_STYLE["base"]["color"] == C["base"]
+    assert fig10_cartpole.SWEEP_STYLE["tv_lqg"]["color"] == C["lqg"]
+    assert style.WONG[6] not in C.values()                       # too close to Youla's orange
+
+
+REFERENCE_DIR = Path(common.__file__).resolve().parent / "reference"
+
+
+@pytest.mark.parametrize("name", [n for n in registry.FIGURES if n not in ("fig13", "tables")])
+def test_every_figure_has_a_small_reference_png(name):
+    """paper_figures/reference/ holds a PNG per figure (Fig 13 is not drawn at paper scale):
+    <module>.png for the diagrams and Fig 3, <module>_paper.png for Figs 7-12."""
+    module = registry.FIGURES[name].rsplit(".", 1)[1]
+    found = [p for p in (REFERENCE_DIR / f"{module}.png", REFERENCE_DIR / f"{module}_paper.png")
+             if p.exists()]
+    assert len(found) == 1, (name, found)
+    limit = 150_000 if name == "fig3" else 400_000
+    assert 0 < found[0].stat().st_size < limit
 
 
 def test_fig9_bode_writes_files_and_shows_the_documented_features(tmp_path):
@@ -69,7 +106,8 @@ def test_fig9_bode_writes_files_and_shows_the_documented_features(tmp_path):
     np.testing.assert_allclose(res["grey"], 0.75 - np.arange(20) * 0.65 / 19, rtol=1e-15)
     assert res["grey"][0] == pytest.approx(0.75) and res["grey"][-1] == pytest.approx(0.1)
     assert f[0] == pytest.approx(5e-3, rel=1e-12) and f[-1] == 25.0 and np.all(np.diff(f) > 0)
-    assert res["config"]["x_range_hz"] == [5e-3, 100.0] and res["config"]["nyquist_hz"] == 25.0
+    # the x axis ends at Nyquist (where the discrete responses end), not at an empty 100 Hz
+    assert res["config"]["x_range_hz"] == [5e-3, 25.0] and res["config"]["nyquist_hz"] == 25.0
     assert Gd.shape == G.shape == (20, f.size) and inv.shape == (2, f.size)
     assert np.all(np.isfinite(Gd)) and np.all(np.isfinite(G)) and np.all(np.isfinite(inv))
 
