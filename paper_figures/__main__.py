@@ -5,6 +5,7 @@ Examples
 ``python -m paper_figures``                    every registered figure, quick scale
 ``python -m paper_figures fig10 --scale paper`` one figure at the paper's settings (hours)
 ``python -m paper_figures fig3 --plot-only``   redraw from the cached results
+``python -m paper_figures --from-reference``   the paper-scale figures from committed results
 
 Names are case-insensitive and leading zeros are ignored (``fig03`` = ``fig3``).
 Exit code 2 for an unknown name (or any other usage error), 1 when ``--plot-only`` finds
@@ -72,21 +73,27 @@ def main(argv: list[str] | None = None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     fast.configure()                   # one BLAS thread, malloc reuse (youla_ref.fast)
+    missing = 0
     for name in dict.fromkeys(names):  # drop duplicates, keep order
         module = importlib.import_module(FIGURES[name])
-        print(f"[{name}] {FIGURES[name]} (scale={args.scale}"
-              f"{', plot only' if args.plot_only else ''}) ...", flush=True)
+        scale = "paper" if args.from_reference else args.scale
+        print(f"[{name}] {FIGURES[name]} (scale={scale}"
+              f"{', plot only' if args.plot_only else ''}"
+              f"{', from the reference results' if args.from_reference else ''}) ...", flush=True)
         start = time.perf_counter()
         try:
-            written = module.run(args.scale, args.out, plot_only=args.plot_only, cache=args.cache)
-        except MissingResults as error:
+            written = module.run(scale, args.out,
+                                 plot_only=args.plot_only, cache=args.cache,
+                                 from_reference=args.from_reference)
+        except MissingResults as error:  # one line; the other figures are still made
             print(f"error: {error}", file=sys.stderr)
-            return 1
+            missing += 1
+            continue
         elapsed = time.perf_counter() - start
         print(f"[{name}] done in {elapsed:.1f} s, wrote:", flush=True)
         for path in written:
             print(f"    {path}", flush=True)
-    return 0
+    return 1 if missing else 0
 
 
 if __name__ == "__main__":

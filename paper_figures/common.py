@@ -31,6 +31,7 @@ from youla_ref import fast
 SCALES = ("quick", "paper")
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 CACHE_ENV = "YOULA_REF_CACHE"
+REFERENCE_RESULTS = Path(__file__).resolve().parent / "reference" / "results"   # committed
 
 # Wall time of ``--scale paper`` on a 2-core Xeon @ 2.00GHz, one process
 # (docs/reproduction.md); shown by ``--help``.
@@ -38,7 +39,7 @@ PAPER_TIME = ("Warning: --scale paper trains as in the paper, on a 2-core machin
               "for Figs 7-8, 8 h for Figs 10-12 (shared cart-pole runs) and 17-34 h more for "
               "Fig 13; --scale quick (the default) makes every figure in about 5 min.")
 
-__all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "PAPER_TIME", "cache_dir", "MissingResults",
+__all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "REFERENCE_RESULTS", "PAPER_TIME", "cache_dir", "MissingResults",
            "HelpFormatter", "check_scale", "save_results", "load_results", "figure_runner", "figure_main",
            "add_common_options", "drawn_figure", "band", "moving_average", "running_average"]
 
@@ -74,13 +75,13 @@ def check_scale(scale: str) -> str:
     return scale
 
 
-def save_results(path: Path, results: dict) -> Path:
+def save_results(path: Path, results: dict, compressed: bool = False) -> Path:
     """Write a flat dict of arrays (and JSON-able ``config``) to ``path`` atomically."""
     arrays = {k: np.asarray(v) for k, v in results.items() if k != "config"}
     arrays["config_json"] = np.array(json.dumps(results.get("config", {}), default=float))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
+    (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
     tmp.replace(path)
     return path
 
@@ -96,16 +97,32 @@ def load_results(path: Path, remedy: str = "run without --plot-only first") -> d
 
 
 def figure_runner(name: str, compute: Callable[[str], dict],
-                  plot: Callable[[dict, Path], list[Path]], per_scale: bool = True):
-    """``run(scale, out_dir, plot_only, cache) -> list[Path]`` for one figure (see module doc)."""
-    def run(scale: str = "quick", out_dir: Path | str = DEFAULT_OUT,
-            plot_only: bool = False, cache: Path | str | None = None) -> list[Path]:
+                  plot: Callable[[dict, Path], list[Path]], per_scale: bool = True, *,
+                  trains: bool = False, reference: Callable[[dict], dict] | None = None):
+    """``run(scale, out_dir, plot_only, cache, from_reference) -> list[Path]`` for one
+    figure (see module doc).
+
+    A figure that trains (``trains=True``) may ship its paper-scale results: ``reference``
+    shrinks the results to the committed copy ``paper_figures/reference/results/
+    <name>_paper.npz`` (written whenever the paper scale is computed), and
+    ``from_reference=True`` draws from that copy without training. A figure that does not
+    train simply computes at the paper scale (seconds)."""
+    short = re.sub(r"^fig0*(\d+).*", r"fig\1", name)            # fig03_example1 -> fig3
+
+    def run(scale: str = "quick", out_dir: Path | str = DEFAULT_OUT, plot_only: bool = False,
+            cache: Path | str | None = None, from_reference: bool = False) -> list[Path]:
         check_scale(scale)
         out_dir, cache = Path(out_dir), cache_dir(cache)
         results_path = cache / "figures" / (f"{name}_{scale}.npz" if per_scale else f"{name}.npz")
         written: list[Path] = []
+        if from_reference and trains:
+            if scale != "paper":
+                raise ValueError(f"from_reference draws the paper scale, got scale={scale!r}")
+            remedy = (f"make them with `python -m paper_figures {short} --scale paper` (hours "
+                      "of training)" + ("" if reference else "; this figure ships none yet"))
+            results = load_results(REFERENCE_RESULTS / f"{name}_paper.npz", remedy=remedy)
+            return plot(results, out_dir)
         if plot_only:
-            short = re.sub(r"^fig0*(\d+).*", r"fig\1", name)      # fig03_example1 -> fig3
             command = f"python -m paper_figures {short}" + (f" --scale {scale}" if per_scale else "")
             results = load_results(results_path, remedy=f"make them with `{command}`")
         else:
@@ -114,6 +131,9 @@ def figure_runner(name: str, compute: Callable[[str], dict],
             else:
                 results = compute(scale)
             written.append(save_results(results_path, results))
+            if scale == "paper" and reference is not None:
+                written.append(save_results(REFERENCE_RESULTS / f"{name}_paper.npz",
+                                            reference(results), compressed=True))
         return written + plot(results, out_dir)
 
     run.__doc__ = f"Compute (or, with plot_only, load) the results of {name} and draw it."
@@ -128,7 +148,8 @@ def figure_main(run: Callable, description: str, argv: list[str] | None = None) 
     args = parser.parse_args(argv)
     fast.configure()
     try:
-        written = run(args.scale, args.out, args.plot_only, args.cache)
+        written = run("paper" if args.from_reference else args.scale, args.out, args.plot_only,
+                      args.cache, args.from_reference)
     except MissingResults as error:
         parser.exit(1, f"error: {error}\n")
     for path in written:
@@ -144,6 +165,10 @@ def add_common_options(parser: argparse.ArgumentParser) -> None:
                         help="redraw from the cached results without computing")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
                         help="folder for the figures (PDF and PNG)")
+    parser.add_argument("--from-reference", action="store_true",
+                        help="draw the paper-scale figures from the results committed in "
+                             "paper_figures/reference/results/ (minutes, no training; "
+                             "implies --scale paper)")
     parser.add_argument("--cache", type=Path, default=None,
                         help=f"folder for results and resumable training runs (default: "
                              f"${CACHE_ENV}, else $XDG_CACHE_HOME/youla-ref, else "
