@@ -1,8 +1,9 @@
 # %% [markdown]
 # # Tutorial 1: RENs from scratch
 #
-# The Youla parameter of the paper's Youla-REN (Sec. "The Youla-REN Policy Class") is a
-# recurrent equilibrium network (REN), eq. (36). In the code's names (`docs/notation.md`):
+# The Youla parameter Q of the paper's Youla-REN (Sec. VII-A, "The Youla-REN Policy
+# Class") is a recurrent equilibrium network (REN), eq. (36). In the code's names
+# (`docs/notation.md`; the REN's own input u and output y are the loop's ỹ and ũ):
 #
 #     v_in_t  = C1 x_t + D12 u_t + bv                neuron input
 #     w_t     = sigma(D11 w_t + v_in_t)              the equilibrium layer
@@ -10,11 +11,14 @@
 #     y_t     = C2 x_t + D21 w_t + D22 u_t + by
 #
 # We never train these matrices. We train unconstrained *direct* parameters theta, and a
-# smooth map theta -> (A, ..., by) makes every theta a contracting REN (Definition 1),
-# or a Lipschitz one (Definition 3), or one satisfying an incremental IQC (Definition 2).
-# This tutorial checks each of those claims numerically. Tutorial 2 differentiates the REN
-# by hand. The derivations are in `docs/ren.md`.
-# Run it with `python tutorials/01_ren_basics.py`.
+# smooth map theta -> (A, ..., by) (Revay et al., cited in Sec. VII-A, item 3) makes every
+# theta a contracting REN (Definition 1), or a Lipschitz one (Definition 3), or one
+# satisfying an incremental IQC (Definition 2). The derivations are in `docs/ren.md`.
+#
+# **What you will see:** the direct-to-explicit map, the equilibrium layer solved neuron
+# by neuron, the contraction LMI built by hand, and the contraction, Lipschitz and
+# passivity bounds checked on random trajectories.
+# Run from the repository root: `python tutorials/01_ren_basics.py`.
 
 # %%
 from pathlib import Path
@@ -27,7 +31,7 @@ from youla_ref import fast, ren, tree
 
 import matplotlib.pyplot as plt
 
-fast.configure()  # one BLAS thread: these are chains of tiny matrix products
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -36,9 +40,9 @@ OUT.mkdir(exist_ok=True)
 # ## 1. Direct parameters -> explicit model
 #
 # `ContractingREN.init` draws direct parameters, and `direct_to_explicit` maps them to the
-# explicit model (and a cache for its VJP, used in tutorial 2). We ask for the rate bound
+# explicit model (and a cache for its VJP, used in Tutorial 2). We ask for the rate bound
 # `alpha_bar = 0.9`. The "long_memory" initialisation starts with A close to the slowest
-# rate the certificate allows, so the bound below is nearly tight. We then add noise to
+# rate the certificate allows (spectral radius near alpha_bar). We then add noise to
 # *every* direct parameter. That makes the draw generic (at that initialisation B1 = 0,
 # so the neurons would not feed the state), and the guarantees hold for any theta.
 
@@ -140,7 +144,7 @@ assert sector >= 0, f"the sector term must be >= 0, got {sector:.3e}"
 # %% [markdown]
 # ## 4. Two trajectories, one input
 #
-# Summing the one-step bound gives Definition 1 in the P-norm,
+# Iterating the one-step bound gives Definition 1 in the P-norm,
 # |x_t - x'_t|_P <= alpha_bar^t |x_0 - x'_0|_P. In the Euclidean norm, the same bound
 # holds with the overshoot beta = sqrt(cond P) of Definition 1. We start six pairs of
 # trajectories from random initial states, each pair under one random input sequence.
@@ -176,8 +180,9 @@ assert rho_A <= alpha_bar, f"spectral radius {rho_A:.4f} > alpha_bar"
 # ## 5. A Lipschitz REN (the paper's gammaREN)
 #
 # `LipschitzREN.init(..., gamma=2.0)` uses the supply (Q, S, R) = (-I/gamma, 0, gamma I)
-# in the same kind of LMI (`ren.iqc_lmi`). Summed over time, it gives Definition 3:
-# sum |Delta y|^2 <= gamma^2 sum |Delta u|^2 + gamma |Delta x_0|_P^2, for every horizon T.
+# in the same kind of LMI (`ren.iqc_lmi`). Summed over time, it gives
+# sum |Delta y|^2 <= gamma^2 sum |Delta u|^2 + gamma |Delta x_0|_P^2 for every horizon T,
+# and taking square roots gives Definition 3 with kappa = sqrt(gamma) |Delta x_0|_P.
 # From equal initial states, every input pair then has the empirical incremental gain
 # ||Delta y||_T / ||Delta u||_T <= gamma. We test 300 random pairs, with input differences
 # from 1e-3 (the linearisation) to 10 (deep into the tanh saturation). Then we scribble
@@ -275,7 +280,7 @@ ax_a.legend(loc="lower left")
 ax_a.grid(True)
 for k, name in enumerate(results):
     g_end, amp = results[name]
-    ax_b.semilogx(amp, g_end, ".", ms=3, color=style.wong(2 + 4 * k), label=name)
+    ax_b.semilogx(amp, g_end, ".", ms=3, color=style.wong((5, 1)[k]), label=name)
 ax_b.axhline(gamma, color="k", ls="--", lw=1.2, label=r"$\gamma$")
 ax_b.set(xlabel=r"input-difference scale (std of $\Delta u$)",
          ylabel=r"$\max_T\;\|\Delta y\|_T / \|\Delta u\|_T$", ylim=(0, 1.35 * gamma),
@@ -286,6 +291,11 @@ fig.savefig(OUT / "01_ren_basics.png", dpi=120)
 print("saved", OUT / "01_ren_basics.png")
 
 # %% [markdown]
-# Next: tutorial 2 derives the REN's gradients by hand (the equilibrium layer through
-# the implicit function theorem, then backpropagation through time) and trains a REN
-# with Adam. Every iterate keeps these certificates, because they hold for every theta.
+# ## Take-away
+#
+# The direct parameterisation puts the certificate in the *structure*: the LMIs of
+# Definitions 1-3 hold for every theta (checked here on a random draw and on one with
+# noise added to every parameter), so training can move theta freely.
+#
+# **Next:** Tutorial 2 derives the REN's gradients by hand (the equilibrium layer through
+# the implicit function theorem, then backpropagation through time) and takes Adam steps.

@@ -1,18 +1,21 @@
 # %% [markdown]
-# # Tutorial 2: adjoints by hand
+# # Tutorial 2: Adjoints by hand
 #
 # youla-ref has no automatic differentiation. Every function has its vector-Jacobian
 # product (VJP) written below it, and training backpropagates through time (BPTT) with
-# one plain loop. This tutorial derives the VJP of one REN step, including the implicit
-# equilibrium layer, codes it in about 30 lines, and checks it three ways: against the
-# library, against central differences, and inside BPTT through a rollout and the
-# direct parameterisation. It ends with a few Adam steps. The model is the REN of
-# Sec. "The Youla-REN Policy Class", eq. (36). The conventions are those of
-# `docs/notation.md`, and the full derivations are in `docs/ren.md`.
+# one plain loop. The model is the REN of Tutorial 1 (Sec. VII-A, eq. (36)); item 3 of
+# Sec. VII-A is why this works: the direct parameterisation is smooth and unconstrained,
+# so plain gradient steps never leave the certified set. Conventions: `docs/notation.md`;
+# full derivations: `docs/ren.md`.
 #
 # Notation: `z_bar` is the cotangent dl/dz of a scalar loss l, with the shape of z.
 # (The paper's v-bar and w-bar are the neuron signals, called `v` and `w` here.)
-# Run it with `python tutorials/02_adjoints_by_hand.py`.
+#
+# **What you will see:** the VJP of one REN step derived (the equilibrium layer by the
+# implicit function theorem) and coded in about 30 lines; checks against the library,
+# against central differences (and how to choose their step h), inside BPTT through a
+# rollout and through the direct parameterisation; then a few Adam steps.
+# Run from the repository root: `python tutorials/02_adjoints_by_hand.py`.
 
 # %%
 import dataclasses
@@ -25,7 +28,7 @@ from youla_ref import bptt, fast, gradcheck, optim, ren, tree
 
 import matplotlib.pyplot as plt
 
-fast.configure()  # one BLAS thread: these are chains of tiny matrix products
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -59,7 +62,7 @@ def as_tree(vjp):
 # sigma' = 1 - w^2 for tanh. Differentiating w = sigma(D11 w + v_in) gives
 # dw = J (dD11 w + D11 dw + dv_in), so (I - J D11) dw = J (dD11 w + dv_in).
 # I - J D11 is unit lower triangular and hence always invertible: that is the
-# well-posedness of tutorial 1, again. Pair with w_bar and transpose:
+# well-posedness of Tutorial 1, again. Pair with w_bar and transpose:
 #
 #     <w_bar, dw> = <J g, dD11 w + dv_in>,    where   (I - D11^T J) g = w_bar.
 #
@@ -287,7 +290,7 @@ ax_a.set(xlabel="finite-difference step h (dimensionless)", ylabel="relative err
          title="(a) central differences of one REN step", ylim=(3e-11, 1e5))
 ax_a.legend(loc="upper center", ncol=2, fontsize="small", columnspacing=1.0)
 ax_a.grid(True)
-ax_b.semilogy(np.arange(len(losses)), losses, color=style.wong(3))
+ax_b.semilogy(np.arange(len(losses)), losses, color="k")
 ax_b.set(xlabel="Adam step", ylabel=r"tracking loss $\frac{1}{2}\,$mean$(y - r)^2$",
          title=r"(b) training a $\gamma$REN, $\gamma$ = 2")
 ax_b.grid(True)
@@ -295,5 +298,11 @@ fig.savefig(OUT / "02_adjoints_by_hand.png", dpi=120)
 print("saved", OUT / "02_adjoints_by_hand.png")
 
 # %% [markdown]
-# The same contract, one step and one step VJP, holds for every block of the closed
-# loop (`docs/architecture.md`), and `youla_ref.bptt.bptt` is the one reverse loop.
+# ## Take-away
+#
+# Each block needs one step and one step VJP; BPTT is the step VJP run backwards in
+# time, and the direct parameterisation's VJP is applied once per window. The same
+# contract holds for every block of the closed loop (`docs/architecture.md`), and
+# `youla_ref.bptt.bptt` is the one reverse loop.
+#
+# **Next:** Tutorial 3 puts a REN into the Youla architecture on an LTI plant.

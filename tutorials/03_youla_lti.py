@@ -1,43 +1,47 @@
 # %% [markdown]
-# # Tutorial 3: the Youla controller on an LTI plant
+# # Tutorial 3: The Youla controller on an LTI plant
 #
-# The paper's Youla architecture (Fig. 1c and Fig. 2, Sec. "Nonlinear Youla
+# The paper's Youla architecture (Fig. 1c and Fig. 2, Sec. III, "Nonlinear Youla
 # Parameterization"; code map in `docs/closed_loop.md`) on the simplest plant it
-# covers: a linear, unstable, partially observed one (Sec. "Restricting to LTI
+# covers: a linear, unstable, partially observed one (Sec. IV-A, "Restricting to LTI
 # Systems"). Five pieces:
 #
-# - the **plant** x+ = A x + B u + w, y = C x + v;
-# - the **observer** xhat+ = A xhat + B u + L (y - C xhat), a copy of the plant
-#   corrected by the measurement;
+# - the **plant** x+ = A x + B u + w, y = C x + v (eq. (14));
+# - the **observer** xhat+ = A xhat + B u + L (y - C xhat) (eq. (15a)), a copy of the
+#   plant corrected by the measurement;
 # - the **base controller** u_b = -K xhat, stabilising (A - BK and A - LC are Schur);
-# - the **innovation** ytilde = y - C xhat: the part of y the observer did not predict;
+# - the **innovation** ytilde = y - C xhat (eq. (11)): the part of y the observer did
+#   not predict;
 # - the **Youla parameter** Q, a dynamic system fed by ytilde whose output utilde is
 #   added to the control, u = u_b + utilde (eq. (13)).
 #
-# Theorem 1 says: for *every* contracting and Lipschitz Q the closed loop is contracting
-# (Theorem 2 is its analogue for nonlinear plants with full state feedback).
-# The reason (Proposition 1) is that the observer error xtilde = x - xhat obeys
-# xtilde+ = (A - LC) xtilde + w - L v whatever u is, so ytilde = C xtilde + v does not
-# depend on Q: Q sits in an open chain ytilde -> Q -> base loop, never in a feedback loop.
-# The Residual architecture (Fig. 1b) feeds Q the measurement y instead, which closes a
-# loop through Q; a large Q then destabilises it. We check all of this numerically.
-# Run with `python tutorials/03_youla_lti.py` (under 20 s, half of it importing python-control).
+# Theorem 1 (part 1) says: for *every* contracting and Lipschitz Q the closed loop is
+# contracting and the map (eta, d) -> z = [x; u] is Lipschitz (Theorem 2 is its
+# analogue for nonlinear plants with full state feedback). The reason (Proposition 1)
+# is that the observer error xtilde = x - xhat obeys xtilde+ = (A - LC) xtilde + w - L v
+# whatever u is, so ytilde = C xtilde + v does not depend on Q: Q sits in an open chain
+# ytilde -> Q -> base loop, never in a feedback loop. The Residual architecture
+# (Fig. 1b) feeds Q the measurement y instead, which closes a loop through Q.
+#
+# **What you will see:** the loop built by hand and checked against `loop.simulate`;
+# Q = 0 reproducing the base controller bit for bit; innovations that do not change when
+# Q is scaled 100-fold; and 24 random contracting RENs, all stable in the Youla loop and
+# mostly unstable in the Residual loop.
+# Run from the repository root: `python tutorials/03_youla_lti.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                                   # one BLAS thread (see README)
-
 import dataclasses
 from pathlib import Path
 
 import control
 import numpy as np
 
-from paper_figures import style                   # before pyplot: selects Agg
-import matplotlib.pyplot as plt
-from youla_ref import blocks, loop, models, ren
+from paper_figures import style                   # before pyplot: selects the Agg backend
+from youla_ref import blocks, fast, loop, models, ren
 
+import matplotlib.pyplot as plt
+
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -123,7 +127,8 @@ for arch in ("youla", "residual"):
 #
 # `zero_output=True` gives a REN whose output is exactly zero (its state still moves).
 # With it, both architectures reproduce the base LQG loop bit for bit, here against the
-# hand-built loop with no Q at all. Every learned policy in the paper starts this way.
+# hand-built loop with no Q at all. Every learned policy of the experiments starts
+# this way, as in the authors' code (`docs/experiments.md`, "Zero-output initialisation").
 
 # %%
 p_zero = ren.ContractingREN.init(1, nq, nv, 1, rng=np.random.default_rng(0), zero_output=True)
@@ -228,23 +233,41 @@ assert np.all(ratio_y[k] < 1e-10), "the same model is harmless in the Youla loop
 # initial surprise xtilde_0, but no instability). In the Residual loop most models, and
 # already an unscaled one (seed 6), diverge: there the REN's output changes y, which it
 # reads again, and a contracting Q in feedback with a stable loop need not be stable.
-# Sec. "Long-Term Stability with Short-Term Training" (Fig. 8) shows the same contrast
-# after training on Doyle's example.
+# Sec. VII-C (Fig. 8; Tutorial 5) shows the same contrast after training on Doyle's
+# example.
+
+# %% [markdown]
+# The figure: the closed-loop state norm of each of the 24 models (first initial state),
+# Youla (left, orange) against Residual (right, green); lighter lines are less scaled Qs.
 
 # %%
 style.apply_style()
-fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.0), sharey=True)
+fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.2), sharey=True)
 t = np.arange(horizon + 1)
+shade = {1.0: 0.6, 10.0: 0.3, 100.0: 0.0}                       # mix with white: lighter = x1
 for ax, arch in zip(axes, ("youla", "residual")):
+    base_c = np.array(style.METHOD_COLOURS[arch])
     for j in range(S):
-        c = scales.index(gain[j, 0, 0])
-        ax.semilogy(t, norms[arch][:, j, 0], color=style.wong(c + 1), lw=0.8, alpha=0.8,
-                    label=rf"Q output $\times${gain[j, 0, 0]:g}" if j < len(scales) else None)
+        c = gain[j, 0, 0]
+        colour = base_c + shade[c] * (1.0 - base_c)
+        label = rf"{arch.capitalize()}, Q output $\times${c:g}" if j < len(scales) else None
+        ax.semilogy(t, norms[arch][:, j, 0], color=colour, lw=0.8, label=label)
     ax.set_title(f"{arch.capitalize()} (Fig. 1{'c' if arch == 'youla' else 'b'})")
     ax.set_xlabel("time step t")
     ax.set_ylim(1e-16, 1e12)
     ax.grid(True)
 axes[0].set_ylabel(r"closed-loop state norm $|[x; \hat{x}; q]|$")
-fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=3)
+handles = [h for ax in axes for h in ax.get_legend_handles_labels()[0]]
+fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize="small")
 fig.savefig(OUT / "03_youla_lti.png", dpi=120)
 print(f"saved {OUT / '03_youla_lti.png'}")
+
+# %% [markdown]
+# ## Take-away
+#
+# On an LTI plant the innovations are blind to Q, so the Youla loop is a cascade of
+# stable systems: any contracting and Lipschitz Q is safe, however large (Theorem 1).
+# The same Q reading y (Residual) closes a new feedback loop, and nothing keeps it stable.
+#
+# **Next:** Tutorial 4 shows what changes for a nonlinear plant, where the innovations
+# do depend on Q (Example 1).

@@ -1,5 +1,5 @@
 # %% [markdown]
-# # Tutorial 4: beyond LTI, when the Youla guarantee needs more
+# # Tutorial 4: Beyond LTI, when the Youla guarantee needs more
 #
 # For a linear plant (Theorem 1) or a fully measured one (Theorem 2), *every*
 # contracting and Lipschitz Youla parameter Q gives a contracting and Lipschitz closed
@@ -8,28 +8,27 @@
 # the same disturbance never meet. What survives is weaker, the *d-tube* property
 # (Definition 5, Theorem 4): trajectories converge to a tube whose radius is set by the
 # unknown disturbance d, and they contract when there is no uncertainty (Corollary 1).
-# This tutorial rebuilds Example 1 in NumPy, separates finite-gain stability from
-# incremental stability numerically, computes the d-tube bound of Theorem 4 for
-# Example 1 and checks trajectories against it, then looks at the transient the bound
-# allows on the nonlinear plant of Sec. VII-B. Run: `python tutorials/04_beyond_lti.py`.
+#
+# **What you will see:** Example 1 rebuilt in NumPy; finite-gain stability kept while
+# incremental stability is lost; the d-tube bound of Theorem 4 computed for Example 1
+# and checked on trajectories; and the transient the bound allows on the nonlinear plant
+# of Sec. VII-B.
+# Run from the repository root: `python tutorials/04_beyond_lti.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                          # one BLAS thread; importing youla_ref changes nothing
-
 import dataclasses
 from pathlib import Path
 
 import numpy as np
 
-from paper_figures import style           # selects the Agg backend: before pyplot
-from youla_ref import loop, models, ren
+from paper_figures import style           # before pyplot: selects the Agg backend
+from youla_ref import fast, loop, models, ren
 from youla_ref.systems import example1, nonlinear
 from youla_ref.theory import analysis
 
 import matplotlib.pyplot as plt
 
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -97,9 +96,10 @@ print(f"linear version, w = 2, after 60 steps: |dx| + |dxhat| = {gap_lin:.1e}")
 # *Finite-gain stability* (Definition 4) bounds the size of a response,
 # ‖z‖_T ≤ γ‖d‖_T + κ(x₀); *contraction* (Definition 1) and *Lipschitzness*
 # (Definition 3) bound the *difference* of two responses. Theorem 3 keeps the first for
-# any finite-gain Q. In Example 1 it is a few lines: ||a + b| − |b|| ≤ |a| gives
-# |x̃⁺| ≤ ½|x̃| + |w|, a bound free of u (the observer-error bound after Theorem 4 with
-# α_o = ½, β_o = 1 and γ_o = 0 since x̂ ignores y). From x = x̂ = 0 it gives ‖x̃‖ ≤ 2‖w‖,
+# any finite-gain Q (under Assumptions A1′–A4). In Example 1 it is a few lines:
+# ||a + b| − |b|| ≤ |a| gives |x̃⁺| ≤ ½|x̃| + |w|, a bound free of u (the observer-error
+# bound after Theorem 4 with α_o = ½, β_o = 1, and √(γ_o² + 1) = 1 because the observer
+# ignores y, so the measurement noise cannot enter). From x = x̂ = 0 it gives ‖x̃‖ ≤ 2‖w‖,
 # then ‖u‖ ≤ 5‖x̃‖ ≤ 10‖w‖ and, from |x⁺| ≤ ½|x| + |u| + |w|, ‖x‖ ≤ 22‖w‖: so z = [x; u]
 # has ‖z‖_T ≤ √(22² + 10²)‖w‖_T ≈ 24.2‖w‖_T. We check both on random disturbances over
 # five decades of size, and the observer bound for a ten times larger gain too.
@@ -159,7 +159,7 @@ print(f"|dw_0| = {hi - lo:.1e}: final x {X[-1]}, ||dz||/||dw|| = {ratio_lip:.1e}
 #     |Δχ_t| ≤ κ₁ α^t + γ₁ ‖d‖_{t−1,∞},   κ₁ = κ̄ |Δx̄₀| + κ̃ (|x̃ᵃ₀| + |x̃ᵇ₀|).
 #
 # The proof of Theorem 4 builds the constants from the parts. Observer: α_o = ½,
-# β_o = 1, γ_o = 0 (so √(γ_o² + 1) = 1), σ_o = β_o/(1 − α_o) = 2, output map h(x) = x
+# β_o = 1, √(γ_o² + 1) = 1 (as in section 2), σ_o = β_o/(1 − α_o) = 2, output map h(x) = x
 # with γ_h = 1, so σ̃_o = 2(γ_h σ_o + 1) = 6 bounds |Δỹ| per unit ‖d‖_∞. Base loop with Q:
 # x⁺ = ½|x| + Q(ỹ) + w contracts with α_c = ½, β_c = 1 (σ_c = 2) and is γ̃_c = 5
 # Lipschitz in ỹ. The two rates are equal, so the proof's lemma (Lemma 1) needs some
@@ -191,13 +191,14 @@ assert np.max(tube[2.0][0][-20:]) > 1.0, "w = 2: the tube should have a positive
 assert max(tails[0.2], tails[0.02], tails[0.0]) < 1e-9, f"w <= 0.2: pairs should meet, {tails}"
 
 # %% [markdown]
-# The bound holds at every size of w and is loose (an existence constant built from
-# products of overshoots). The tube is an upper bound: its actual radius may be 0, and
-# here it is for w ≤ 0.2, where all 32 pairs still meet: contraction is lost only once
-# the disturbance is large enough. With w = 0 the bound decays at rate ¾, yet this is not
-# contraction in the sense of Definition 1: κ₁ keeps the term κ̃(|x̃ᵃ₀| + |x̃ᵇ₀|), which
-# is not 0 even for two trajectories that start at the same point with the same observer
-# error. The paper calls this "contracting with transients".
+# The bound holds at each size of w tried; its constants are existence constants built
+# from products of overshoots, not tight ones. The tube is an upper bound: its actual
+# radius may be 0, and here it is for w ≤ 0.2, where all 32 pairs still meet: of the
+# four sizes tried, contraction is lost only at the largest, w = 2. With w = 0 the bound
+# decays at rate ¾, yet this is not contraction in the sense of Definition 1: κ₁ keeps
+# the term κ̃(|x̃ᵃ₀| + |x̃ᵇ₀|), which is not 0 even for two trajectories that start at
+# the same point with the same observer error. The paper calls this "contracting and
+# Lipschitz with transients".
 #
 # **Corollary 1.** With no uncertainty at all (d = 0 and x̂₀ = x₀) the innovations are
 # exactly 0, Q(0) = 0, and x⁺ = ½|x| contracts: |Δx_t| ≤ 2^(−t)|Δx₀|.
@@ -217,7 +218,7 @@ print(f"Corollary 1 on Example 1: max |dx_t| / (2^-t |dx_0|) = {r:.3f}")
 # controller of Sec. VII-B) with a random contracting REN as Q, its output map scaled by
 # 20 (still contracting; its Lipschitz bound grows twenty-fold). Theorem 4's constants
 # would need a contraction certificate of this base loop (x₁² and x₁x₃ make it
-# state-dependent; the paper takes one from the literature, the library has none), but
+# state-dependent; the paper cites one for Assumptions A1–A4, the library has none), but
 # the structure of κ₁ shows. Two pairs share the plant states x₀ and the REN states q₀:
 # one with observer errors x̃₀ ≠ 0, one with x̂₀ = x₀ (Corollary 1). d = 0 in both,
 # over 40 s; |Δχ| is the distance of the stacked loop states [x; x̂; q].
@@ -286,3 +287,15 @@ axs[2].set(xlabel="time (s)", ylabel=r"$|\Delta\chi_t|$", ylim=(1e-14, 1e8),
 axs[2].legend(loc="lower left")
 fig.savefig(OUT / "04_beyond_lti.png", dpi=120)
 print("saved", OUT / "04_beyond_lti.png")
+
+# %% [markdown]
+# ## Take-away
+#
+# With a nonlinear plant the innovations depend on Q, so a contracting Q can break
+# contraction (Example 1). What the Youla structure still guarantees is the d-tube
+# property of Theorem 4: a tube set by the unknown disturbance, plus transients from
+# the initial observer error; with no uncertainty at all the loop contracts (Corollary 1).
+# Tutorial 7 shows how a small-gain condition restores contraction (Proposition 2).
+#
+# **Next:** Tutorial 5 trains Youla-REN and Residual-REN policies by analytic policy
+# gradients on Doyle's LQG example.

@@ -1,33 +1,36 @@
 # %% [markdown]
-# # Tutorial 5: training with analytic policy gradients (Doyle's example)
+# # Tutorial 5: Training with analytic policy gradients (Doyle's example)
 #
 # Sec. VII-C, "Long-Term Stability with Short-Term Training", and Fig. 8: Doyle's LQG
 # example, whose optimal controller sits close to unstable ones. A Youla-REN and a
-# Residual-REN are trained by backpropagating a window's cost through the known plant,
-# the observer, the base controller and the REN (`docs/experiments.md`, "The common
-# protocol"). We write the training loop by hand, check that the gradient ignores the
-# carried state, clip and take Adam steps, train seed ensembles, resume a saved run,
-# and test the policies on a horizon longer than training. Fig. 8's claim: the Youla-REN
-# stays stable on long horizons, while a Residual-REN can look good over the training
-# horizon and blow up later. Run it with `python tutorials/05_training_doyle.py`.
+# Residual-REN (eq. (42)) are trained by backpropagating a window's cost through the
+# known plant, the observer, the base controller and the REN (the analytic policy
+# gradients of Sec. VII; protocol in `docs/experiments.md`, "The common protocol").
+# Fig. 8's claim: the Youla-REN stays stable on long horizons, while a Residual-REN can
+# look good over the training horizon and blow up later.
+#
+# **What you will see:** the training loop written by hand and checked bitwise against
+# `train.train`; a check that the gradient ignores the carried state; clipping and Adam;
+# a seed ensemble equal to separate runs; a resumed run equal to an uninterrupted one;
+# and Youla against Residual tested on a horizon three times the training episode.
+# Run from the repository root: `python tutorials/05_training_doyle.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                                   # one BLAS thread (see README)
-
 import dataclasses
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from paper_figures import style                    # before pyplot: selects Agg
-import matplotlib.pyplot as plt
+from paper_figures import style                    # before pyplot: selects the Agg backend
+from youla_ref import fast
 from youla_ref import loop as cl
 from youla_ref import models, optim, runs, train, tree
 from youla_ref.systems import doyle
 
+import matplotlib.pyplot as plt
+
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -35,12 +38,14 @@ OUT.mkdir(exist_ok=True)
 # %% [markdown]
 # ## 1. The task and the zero-output start
 #
-# Plant eq. (40) (forward Euler, dt = 0.01 s), cost g = 1000 (x1 + x2)^2 + u^2, a
-# de-tuned LQG as base controller, and a contracting REN (1 input, 2 states, 8
-# neurons, 1 output) whose output starts at exactly 0. `Policy("youla")` feeds it the
-# innovation ytilde = y - C xhat, `Policy("residual")` the measurement y (eq. (42)).
-# Both start as the base controller, from the same parameters. Every array of an
-# ensemble of S seeds carries a leading axis of length S.
+# Plant eq. (40) (forward Euler, dt = 0.01 s), cost g = 1000 (x1 + x2)^2 + u^2 (the
+# authors' code weights (x1 + x2)^2 by q = 1000 where eq. (41) prints q^2;
+# `docs/experiments.md`, departure 4), a de-tuned LQG as base controller, and a
+# contracting REN (1 input, 2 states, 8 neurons, 1 output) whose output starts at
+# exactly 0. `Policy("youla")` feeds it the innovation ytilde = y - C xhat,
+# `Policy("residual")` the measurement y (eq. (42)). Both start as the base controller,
+# from the same parameters. Every array of an ensemble of S seeds carries a leading axis
+# of length S.
 
 # %%
 task = doyle.task()
@@ -168,8 +173,9 @@ assert np.array_equal(np.array(done.train_loss), np.array(ref.train_loss))
 # %% [markdown]
 # ## 5. Youla-REN and Residual-REN in miniature
 #
-# The paper trains 10 seeds for 4000 epochs, with 200-step windows of 10 000-step
-# episodes, at rates 1e-2 (Youla) and 3e-4 (Residual). Here: 2 seeds, 100 epochs,
+# The full experiment (`docs/experiments.md`) trains 10 seeds for 4000 epochs, with
+# 200-step windows of 10 000-step episodes (the paper's 100 s training horizon), at the
+# authors' rates 1e-2 (Youla) and 3e-4 (Residual). Here: 2 seeds, 100 epochs,
 # 50-step windows of 500-step episodes (5 s), one rate 3e-2 for both, and the
 # parameters kept every 10 epochs. As in `paper_figures/fig08_doyle.py` the Residual
 # trains first and the Youla continues each seed's generator.
@@ -229,17 +235,17 @@ for a in g:
     assert np.array_equal(g[a][:, 0], np.stack([g_base] * S, axis=1)), "epoch 0 is not the base"
 
 # %% [markdown]
-# Training lowers both costs over the training horizon. The Youla-REN is contracting
-# for every parameter value (Theorem 1: Doyle's observer is exact, so the innovation does
-# not depend on Q), and its long-horizon cost is finite and below the base at every
+# Training lowers both costs over the training horizon. The Youla-REN's closed loop is
+# contracting for every parameter value (Theorem 1: the plant is LTI, so the innovation
+# does not depend on Q), and its long-horizon cost is finite and below the base at every
 # epoch tested, its third episode costing less than twice its first. The Residual-REN
 # closes a loop y -> Q -> u -> y that nothing keeps stable. At some epochs its cost
 # over the first episode is below the base, while its cost over the third episode is
 # more than 10 times that of the first: the loop is unstable, and training on one
 # episode did not see it (Fig. 8b's point). In this miniature the Residual's
-# first-episode cost also ends lower than the Youla's, and the Youla's is still more
-# than twice the optimal LQG's; the paper's 4000 epochs take the Youla close to the
-# optimum.
+# first-episode cost also ends lower than the Youla's, and the Youla's 3-episode cost is
+# still more than twice the optimal LQG's; in the paper (Fig. 8a) 4000 epochs take the
+# Youla-REN close to the optimum.
 
 # %%
 for a in g:
@@ -259,39 +265,59 @@ i, s = np.unravel_index(np.argmax(growth), trap.shape)
 # %% [markdown]
 # ## 6. Figure
 #
-# (a) Test cost against epoch over 3 episodes (solid) and over the first (dashed), each
-# seed; costs above the axis are drawn as triangles at the top. (b) The running average
-# cost of the Residual that grows most among those of the list above, and of the Youla
-# of the same seed and epoch, with the base and the optimal LQG on the same draw.
+# (a) Test cost against epoch, relative to the base controller's on the same horizon:
+# over 3 episodes (solid) and over the first (dotted), each seed, with the optimal LQG's
+# 3-episode ratio; ratios above the axis are drawn as triangles at the top. (b) The
+# running average cost of the Residual that grows most among those of the list above,
+# and of the Youla of the same seed and epoch, with the base and the optimal LQG on the
+# same draw.
 
 # %%
 style.apply_style()
-fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(8.4, 3.6))
-top, colour = 3e4, {"youla": style.wong(2), "residual": style.wong(3)}
-for a, c in colour.items():
+colour, ref_ls = style.METHOD_COLOURS, style.REFERENCE_LINESTYLE
+fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(8.4, 3.8))
+top = 3.0                                                   # ratios above it: triangles
+for a in ("youla", "residual"):
     for sd in range(S):
-        for vals, ls, what in ((long[a][:, sd], "-", "3 episodes"),
-                               (short[a][:, sd], "--", "episode 1")):
-            ax_a.plot(epochs, np.minimum(np.nan_to_num(vals, nan=np.inf), top), ls, color=c,
-                      lw=1, label=f"{a.capitalize()}, {what}" if sd == 0 else None)
-        over = ~(long[a][:, sd] < top)
-        ax_a.plot(epochs[over], np.full(over.sum(), top), "^", color=c, ms=5)
-for val, ls, lab in ((base_long, "-", "Base, 3 episodes"), (base_short, "--", "Base, episode 1")):
-    ax_a.axhline(val, color=style.wong(4), ls=ls, lw=1, label=lab)
-ax_a.set(yscale="log", ylim=(5e3, top * 1.15), xlabel="training epoch",
-         ylabel="time-averaged test cost", title="(a) test cost during training (2 seeds)")
+        for vals, ls, what in ((long[a][:, sd] / base_long, "-", "3 episodes"),
+                               (short[a][:, sd] / base_short, ":", "episode 1")):
+            ax_a.plot(epochs, np.minimum(np.nan_to_num(vals, nan=np.inf), top), ls,
+                      color=colour[a], lw=1.2,
+                      label=f"{a.capitalize()}-REN, {what}" if sd == 0 else None)
+        over = ~(long[a][:, sd] / base_long < top)
+        ax_a.plot(epochs[over], np.full(over.sum(), top), "^", color=colour[a], ms=5)
+ax_a.axhline(1.0, color=colour["base"], ls=ref_ls, lw=1.2, label="Base")
+ax_a.axhline(opt_long / base_long, color=colour["lqg"], ls=ref_ls, lw=1.2,
+             label="Optimal LQG")
+ax_a.set(yscale="log", ylim=(0.15, top * 1.2), xlabel="training epoch",
+         ylabel="test cost / base cost (same horizon)",
+         title="(a) test cost during training (2 seeds)")
+ax_a.set_yticks([0.25, 0.5, 1, 2, 3], ["0.25", "0.5", "1", "2", "3"])
+ax_a.minorticks_off()
 t = np.arange(1, T_test + 1) / T_ep
 run_avg = lambda x: np.cumsum(x) / np.arange(1, x.size + 1)   # noqa: E731
 with np.errstate(over="ignore", invalid="ignore"):
-    for a, c in colour.items():
-        ax_b.plot(t, run_avg(g[a][:, i, s]), color=c, lw=1)
-ax_b.plot(t, run_avg(g_base), color=style.wong(4), ls="--", lw=1)
-ax_b.plot(t, run_avg(g_opt), color=style.wong(1), ls=":", lw=1.2, label="Optimal LQG")
+    for a in ("youla", "residual"):
+        ax_b.plot(t, run_avg(g[a][:, i, s]), color=colour[a], lw=1.2)
+ax_b.plot(t, run_avg(g_base), color=colour["base"], ls=ref_ls, lw=1.2)
+ax_b.plot(t, run_avg(g_opt), color=colour["lqg"], ls=ref_ls, lw=1.2)
 ax_b.axvline(1.0, color="grey", lw=0.6)
 ax_b.set(yscale="log", ylim=(1e3, 1e6), xlim=(0, 3),
          xlabel=f"time / training episode (1 = {T_ep * doyle.DT:g} s)",
          ylabel="running average cost",
          title=f"(b) one test rollout: epoch {epochs[i]}, seed {s}")
-fig.legend(loc="outside lower center", ncol=4, fontsize="small", frameon=False)
+fig.legend(loc="outside lower center", ncol=3, fontsize="small", frameon=False)
 fig.savefig(OUT / "05_training_doyle.png", dpi=110)
 print("saved", OUT / "05_training_doyle.png")
+
+# %% [markdown]
+# ## Take-away
+#
+# Analytic policy gradients are BPTT through the whole known loop, one window at a time.
+# They optimise what the training window shows; only the structure speaks for longer
+# horizons. The Youla-REN's loop is stable for every parameter value, so its long-run
+# cost stays bounded; a Residual-REN can beat the base over the training episode and
+# still be unstable.
+#
+# **Next:** Tutorial 6 trains a Youla-REN on a nonlinear plant with a cost that does not
+# ask for stability at all.

@@ -1,34 +1,34 @@
 # %% [markdown]
-# # Tutorial 6: a Youla-REN with an economic cost on a nonlinear plant
+# # Tutorial 6: A Youla-REN with an economic cost on a nonlinear plant
 #
 # Sec. VII-B, "Nonlinear System with Economic Cost", and Fig. 7. The cost rewards small
 # controls and says nothing about the state, so an unconstrained learner is free to
-# destabilise the loop. A Youla-REN is built not to: whatever its parameters, Q is
-# contracting, and wrapped around a stabilising base controller and observer that is
-# what the paper's guarantee (Theorem 4) asks of it. So every iterate of training keeps
-# the loop stable while the cost drops below the base controller's. We build the cost
-# and the stability question in NumPy, check that a zero-output REN *is* the base
-# controller, train a small Youla-REN with the library's training loop (Fig. 7 in
-# miniature) and compare rollouts. Settings of the full experiment:
-# `docs/experiments.md`. Run: `python tutorials/06_nonlinear_economic.py`.
+# destabilise the loop. A Youla-REN is built not to: whatever its parameters, Q is a
+# contracting and Lipschitz REN, and around a base controller and observer that meet
+# Assumptions A1-A4 that is all Theorem 4 asks. So every iterate of training gives a
+# d-tube contracting and Lipschitz loop (Tutorial 4), while the cost drops below the
+# base controller's. Settings of the full experiment: `docs/experiments.md`.
+#
+# **What you will see:** the cost, and the instability it invites, in NumPy; a
+# zero-output REN that *is* the base controller; a small Youla-REN trained with the
+# library's training loop (Fig. 7a in miniature); and rollouts of the trained policy
+# against the base (Fig. 7b).
+# Run from the repository root: `python tutorials/06_nonlinear_economic.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                          # one BLAS thread; importing youla_ref changes nothing
-
 import time
 from pathlib import Path
 
 import numpy as np
 
-from paper_figures import style           # selects the Agg backend: before pyplot
+from paper_figures import style           # before pyplot: selects the Agg backend
 from paper_figures import fig07_nonlinear
-from youla_ref import loop, models, ren, train
+from youla_ref import fast, loop, models, ren, train
 from youla_ref.systems import nonlinear as nl
 
 import matplotlib.pyplot as plt
 
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -71,12 +71,12 @@ print(f"u = 0 (zero cost): {escaped.sum()} of {escaped.size} test initial states
 # ## 2. The base controller and the Youla architecture
 #
 # The base controller is static, u_b = y₁ − 1.5 y₂ (eq. (9) with Kx = 0,
-# Ky = [1, −1.5]). Near the origin the loop is stable with or without it (the danger
-# of u ≡ 0 is global, not local); the base controller speeds up the slowest mode and,
-# unlike u ≡ 0, holds every test initial state. The paper establishes Assumptions
-# A1–A4 for it and the observer
-# (eq. (38)): a noise-free copy of the plant with the correction (y₂ − x̂₃) − (y₁ − x̂₂)
-# on ẋ̂₃. The Youla controller (eq. (13)) adds ũ = Q(ỹ), where Q reads the innovations
+# Ky = [1, −1.5]). Near the origin the loop is stable with or without it (the danger of
+# u ≡ 0 is global, not local); the base controller speeds up the slowest mode and,
+# unlike u ≡ 0, holds every test initial state. The paper states, citing a contraction
+# analysis, that Assumptions A1–A4 hold for it and the observer (eq. (38)): a
+# noise-free copy of the plant with the correction (y₂ − x̂₃) − (y₁ − x̂₂) on ẋ̂₃. The
+# Youla controller (eq. (13)) adds ũ = Q(ỹ), where Q reads the innovations
 # ỹ = y − [x̂₂; x̂₃]. Q is a contracting REN started with output exactly 0, so training
 # starts *at* the base controller.
 
@@ -106,9 +106,9 @@ print(f"base controller: test cost J_base = {J_base:.2f}, max |x| = {np.abs(base
 # takes one Adam step; the seeds train side by side as an ensemble. We start from the
 # figure's quick settings and shrink further to fit in seconds: a REN with 8 states and
 # 16 neurons instead of 16 and 128, 100-step (5 s) windows instead of 200, 24 epochs
-# (the paper: 2500) and so a ten times larger learning rate, dropped ×0.1 at half and
-# ×0.01 at three quarters of the run as in the paper. The test cost is always the full
-# 10 s on the fixed test set.
+# (the full experiment: 2500) and so a ten times larger learning rate, dropped ×0.1 at
+# half and ×0.01 at three quarters of the run as in the full experiment. The test cost
+# is always the full 10 s on the fixed test set.
 
 # %%
 s = dict(QUICK, seeds=3, epochs=24, learning_rate=3e-3,
@@ -139,9 +139,10 @@ print(f"final / base: {test_cost[-1] / J_base}; worst test cost of any iterate "
 
 # %% [markdown]
 # Every training loss (one per iterate) and every test cost (every second iterate, on
-# the full 10 s test set) is finite: `train.train` would have stopped with a
-# `TrainingError` otherwise. Nothing in the cost asked for stability; it comes from the
-# structure, a contracting Q around a stabilising base controller.
+# the full 10 s test set) is finite (asserted above; a non-finite training loss would
+# also have stopped `train.train` with a `TrainingError`). Nothing in the cost asked
+# for stability; it comes from the structure, a contracting Q around a stabilising base
+# controller.
 #
 # The training loss is much noisier than the test cost: each epoch sees only 8 fresh
 # initial states, over a 5 s window. To compare it with the base
@@ -200,34 +201,49 @@ assert np.abs(rolls["Youla-REN"].x).max() < 100, "the trained loop should stay b
 
 # %% [markdown]
 # ## 5. The figure
+#
+# (a) Training loss (thin) and test cost (dots) relative to the base controller, each
+# seed. (b) Fig. 7b in miniature: u and x₂ of the base (dashed) and the trained
+# Youla-REN (solid), with the soft limits ±u_max (dotted). One legend for both panels.
 
 # %%
 style.apply_style(font_size_units=11)
+colour, ref_ls = style.METHOD_COLOURS, style.REFERENCE_LINESTYLE
 fig = plt.figure(figsize=(9.0, 4.2))
 grid = fig.add_gridspec(2, 2, width_ratios=[1.1, 1])
 ax_a = fig.add_subplot(grid[:, 0])
 ratio = train_loss / base_loss
 for j in range(S):
-    ax_a.plot(np.arange(1, config.epochs + 1), ratio[:, j], color=style.WONG[5], alpha=0.8,
-              linewidth=0.8, label="training loss / base, same window" if j == 0 else None)
-    ax_a.plot(epochs, test_cost[:, j] / J_base, color=style.WONG[3], marker=".",
-              label="test cost / base (10 s test set)" if j == 0 else None)
-ax_a.axhline(1.0, color=style.WONG[2], linestyle="--", label="base controller")
-top = max(1.1 * ratio.max(), 1.6 * ratio[config.epochs // 2:].max())  # legend room, top right
-ax_a.set(xlabel="epoch", ylabel="cost relative to the base controller", ylim=(0, top),
-         title=f"(a) cost during training, {S} seeds")
-ax_a.legend(loc="upper right")
+    ax_a.plot(np.arange(1, config.epochs + 1), ratio[:, j], color=colour["youla"], alpha=0.45,
+              linewidth=0.8, label="Youla-REN: training loss / base, same window"
+              if j == 0 else None)
+    ax_a.plot(epochs, test_cost[:, j] / J_base, color=colour["youla"], marker=".",
+              label="Youla-REN: test cost / base (10 s test set)" if j == 0 else None)
+ax_a.axhline(1.0, color=colour["base"], linestyle=ref_ls, label="Base controller")
+ax_a.set(xlabel="epoch", ylabel="cost relative to the base controller",
+         ylim=(0, 1.05 * ratio.max()), title=f"(a) cost during training, {S} seeds")
 t = np.arange(fig_b.W.shape[0]) * nl.DT
 ax_u, ax_x = fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, 1])
-for (name, r), c in zip(rolls.items(), (style.WONG[2], style.WONG[3])):
-    ax_u.plot(t, r.u[:, 0, :], color=c, alpha=0.35, linewidth=0.8)
-    ax_x.plot(t, r.x[:-1, 1, :], color=c, alpha=0.35, linewidth=0.8)
-    ax_x.plot([], [], color=c, label=name)
+for r, key, ls in zip(rolls.values(), ("base", "youla"), (ref_ls, "-")):
+    ax_u.plot(t, r.u[:, 0, :], color=colour[key], ls=ls, alpha=0.5, linewidth=0.8)
+    ax_x.plot(t, r.x[:-1, 1, :], color=colour[key], ls=ls, alpha=0.5, linewidth=0.8)
 for level in (nl.U_MAX, -nl.U_MAX):
     ax_u.axhline(level, color="k", linestyle=":", linewidth=1)
-ax_u.set(ylabel="$u$", title="(b) rollouts; dotted: $\\pm u_{\\max}$")
+ax_u.plot([], [], color="k", linestyle=":", linewidth=1, label=r"$\pm u_{\max}$ (panel b)")
+ax_u.set(ylabel="$u$", title="(b) rollouts from the Fig. 7b initial states")
 ax_u.tick_params(labelbottom=False)
 ax_x.set(xlabel="time (s)", ylabel="$x_2$")
-ax_x.legend(loc="upper right")
+handles = [h for ax in (ax_a, ax_u) for h in ax.get_legend_handles_labels()[0]]
+fig.legend(handles=handles, loc="outside lower center", ncol=4, frameon=False)
 fig.savefig(OUT / "06_nonlinear_economic.png", dpi=120)
 print("saved", OUT / "06_nonlinear_economic.png")
+
+# %% [markdown]
+# ## Take-away
+#
+# The economic cost alone would pick u ≡ 0, which loses most initial states. The
+# Youla-REN learns a cheaper control than the base controller's, and its structure, not
+# its cost, keeps every iterate stable: no reward shaping was needed.
+#
+# **Next:** Tutorial 7 adds model uncertainty (the cart-pole), where the innovations
+# depend on Q and a small-gain bound on a filtered Q restores the guarantee.

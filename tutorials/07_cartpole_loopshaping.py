@@ -1,34 +1,37 @@
 # %% [markdown]
-# # Tutorial 7: loop shaping and robustness on the cart-pole
+# # Tutorial 7: Loop shaping and robustness on the cart-pole
 #
 # Sec. VII-D, "Robust Stability with Model Uncertainty" (settings in
 # `docs/experiments.md`): a linearised cart-pole whose pole mass m_p is only known to
 # lie in [0.14, 0.35] kg, an LQG base controller designed at 0.2 kg, and a learned
 # Youla parameter. With the wrong mass the observer is wrong, so the innovation ytilde
-# now depends on what the policy does: Q sits inside a feedback loop. Proposition 2
-# (Fig. 4) keeps that loop stable by a small-gain argument on filtered signals,
-# Q = W1 o Qbar o W2. We build the loop, compute the bound of Table 2 by a frequency
-# sweep, draw Fig. 9 in miniature, check that a zero-output policy is the base
-# controller, train a small Youla-gammaREN for a few epochs and test it across masses.
-# Run it with `python tutorials/07_cartpole_loopshaping.py`.
+# now depends on what the policy does: Q sits inside a feedback loop, and Theorem 1 no
+# longer applies. Proposition 2 (Fig. 4) keeps that loop contracting by an IQC condition
+# on filtered signals, Q = W1 o Qbar o W2; with a Lipschitz bound it is the incremental
+# small-gain theorem (Remark 3).
+#
+# **What you will see:** the base-controlled loop G_Delta built by hand; the bound on
+# gamma of Table II computed by a frequency sweep; Fig. 9a in miniature; a zero-output
+# policy that is the base controller; a small Youla-gammaREN trained for a few epochs
+# and tested at every mass with the same initial states and noise.
+# Run from the repository root: `python tutorials/07_cartpole_loopshaping.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                                   # one BLAS thread (see README)
-
 from pathlib import Path
 
 import control
 import numpy as np
 
-from paper_figures import style                    # before pyplot: selects Agg
-import matplotlib.pyplot as plt
+from paper_figures import style                    # before pyplot: selects the Agg backend
+from youla_ref import fast
 from youla_ref import loop as cl
 from youla_ref import models, train
 from youla_ref.systems import cartpole as cp
 from youla_ref.systems import loopshaping
 
+import matplotlib.pyplot as plt
+
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True, linewidth=100)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -66,17 +69,21 @@ assert Gd_nom < 1e-12, f"G_d should vanish at the design mass, got {Gd_nom:.2e}"
 # ## 2. The filter W2 and the small-gain choice of gamma
 #
 # W2(s) = (s + 3)^4 / (nu (s + 50)^4), nu = 5e-4 (eq. (43)): (3/50)^4 / nu = 0.026 at
-# low frequency, rising (50/3)^4 = 77 000-fold to 1/nu = 2000 above 50 rad/s. Qbar is a gammaREN
-# (Lipschitz bound gamma), so Q = Qbar o W2 is allowed much more gain at low frequency,
-# where G_d is small, than at its resonance. The loop utilde -> ytilde -> W2 -> Qbar ->
-# utilde is stable if gamma ||W2 G_d||_inf < 1 (Remark 3 after Proposition 2: the
-# incremental small-gain theorem). The authors take gamma = 0.95 / ||W2 G_d||_inf, the
-# norm taken at the worse of the two end masses.
+# low frequency, rising (50/3)^4 = 77 000-fold to 1/nu = 2000 above 50 rad/s. Qbar is
+# a gammaREN (Lipschitz bound gamma), so Q = Qbar o W2 has gain at most gamma |W2|: held
+# back at low frequency and allowed far more at high frequency, which (the paper notes)
+# helps it correct displacements of the pole angle quickly. The loop
+# utilde -> ytilde -> W2 -> Qbar -> utilde is contracting if gamma ||W2 G_d||_inf < 1
+# (Remark 3): |G_d| must stay below 1/(gamma |W2|), and 1/|W2| is the paper's template
+# for G_d over the mass range. The paper takes gamma as the inverse of ||W2 G_d||_inf;
+# the authors' code uses 0.95 / ||W2 G_d||_inf, the norm taken at the worse of the two
+# end masses.
 #
 # The filter used in training is the zero-order-hold (ZOH) discretisation of W2(s), as
 # the authors' 5-digit matrices. ZOH maps poles exactly, not zeros: below a few hertz
-# its gain is far above |W2(j omega)| (`docs/experiments.md`). The bound, and so the
-# guarantee, is computed for the discrete filter actually used.
+# its gain is far above |W2(j omega)| (`docs/experiments.md`), though it still grows
+# with frequency. The bound, and so the guarantee, is computed for the discrete filter
+# actually used.
 
 # %%
 def mag(sys, f_hz):
@@ -92,6 +99,7 @@ cont = mag(cp.w2_continuous(cp.NU_YOULA), f_show)
 print(f"|W2| at {f_show} Hz: hard-coded {hard}, exact ZOH {zoh}, continuous {cont}")
 assert np.allclose(hard, zoh, rtol=1e-3), "hard-coded W2 is not the ZOH of W2(s)"
 assert abs(cont[0] / ((3 / 50) ** 4 / cp.NU_YOULA) - 1) < 0.01 and np.all(hard[:3] > 10 * cont[:3])
+assert np.all(np.diff(hard) > 0) and np.all(np.diff(cont) > 0), "|W2| should grow with frequency"
 
 # %% [markdown]
 # **The H-infinity norm by a frequency sweep.** For a stable discrete SISO system,
@@ -122,16 +130,17 @@ print(f"||W2 G_d||_inf at (0.14, 0.35) kg: {[round(v[0], 6) for v in sweeps.valu
       f"{sweeps[cp.M_P_MAX][1]:.4f} Hz; control.system_norm {norm_ctrl:.6f}; library "
       f"{lib.value:.6f} (worst {lib.worst_mass} kg)")
 print(f"gamma = 0.95 / {norm_sweep:.6f} = {gamma:.5f} (authors' hard-coded {cp.GAMMA_YOULA:.5f}; "
-      f"Table 2 prints 1.7)")
+      f"Table II prints 1.7)")
 assert abs(norm_sweep / lib.value - 1) < 1e-6 and abs(norm_ctrl / lib.value - 1) < 1e-6
 assert lib.worst_mass == cp.M_P_MAX and abs(gamma / cp.GAMMA_YOULA - 1) < 1e-4
+assert abs(sweeps[cp.M_P_MAX][1] - 0.34) < 0.01, f"peak at {sweeps[cp.M_P_MAX][1]:.3f} Hz"
 
 # %% [markdown]
 # Proposition 2 needs the bound for every mass of the range, not only the two ends.
 # On a grid of 43 masses the norm grows monotonically away from 0.2 kg on both sides,
 # so the ends are the worst and gamma ||W2 G_d(m_p)||_inf <= 0.95 everywhere in the grid.
 #
-# Table 2's other policies close other loops. Without a filter, Qbar sees ytilde
+# Table II's other policies close other loops. Without a filter, Qbar sees ytilde
 # itself and gets one flat allowance at all frequencies. The Residual-gammaREN sees
 # W2f(y), and G: utilde -> y does not vanish at the design mass: ||G||_inf is more than
 # 100 times ||G_d||_inf, so even with a filter 20 times weaker (nu = 1e-2) its gamma is
@@ -156,9 +165,9 @@ assert gammas["fr"] < gammas["yr"] / 10, f"Residual gamma {gammas['fr']} vs Youl
 # ## 3. Zero output is the base controller
 #
 # Every policy starts with output exactly 0 (`docs/experiments.md`, "Zero-output
-# initialisation"). A small Youla-gammaREN (8 states, 16 neurons instead of the paper's
-# 84 and 128), then, *is* the base controller: the closed loop equals an independent
-# rollout of the base LQG bit for bit.
+# initialisation"). A small Youla-gammaREN (8 states, 16 neurons instead of the full
+# experiment's 84 and 128), then, *is* the base controller: the closed loop equals an
+# independent rollout of the base LQG bit for bit.
 
 # %%
 rng = np.random.default_rng(0)
@@ -225,9 +234,12 @@ for k in cost:
 # less than 5 % from 0.14 to 0.26 kg, then rises by more than half towards 0.35 kg,
 # where the observer's model is most wrong. After eight epochs the trained policy is
 # cheaper than the base at every mass, the heaviest mass still the most expensive, and
-# still far above the LQG that knows the mass (the paper's 1600 epochs come close to
-# it). The nominal LQG with the true noise is far cheaper near 0.2 kg but unstable at
-# both ends of the range: that is why the base controller was de-tuned.
+# still far above the LQG that knows the mass (in the full experiment, 1600 epochs bring
+# the Youla-gammaREN close to it: Fig. 10c). The nominal LQG with the true noise is far
+# cheaper at 0.2 kg but unstable at both ends of the range (its cost grows more than
+# tenfold from the first episode to the third): that is why the base controller's
+# Kalman filter was de-tuned, "to ensure closed-loop stability across the whole
+# uncertain m_p range".
 
 # %%
 for k in ("trained", "base"):
@@ -260,16 +272,31 @@ for k, mk in enumerate(np.linspace(0.14, 0.35, 12)):
     ax_a.semilogx(f, db, color=(0.75 - 0.65 * k / 11,) * 3, lw=0.8,
                   label=f"$m_p$ = {mk:.2f} kg" if k in (0, 11) else None)
 limit_db = -20 * np.log10(gamma * np.abs(loopshaping.frequency_response(W2, f)))
-ax_a.semilogx(f, limit_db, color=style.wong(2), lw=1.2, label=r"$1/(\gamma|W_2|)$")
+ax_a.semilogx(f, limit_db, color=style.wong(2), lw=1.2,           # Fig. 9's "yellow"
+              label=r"$1/(\gamma|W_2|)$")
 ax_a.set(xlabel="frequency (Hz)", ylabel="magnitude (dB)", ylim=(-140, 10), xlim=(5e-3, 25),
          title=r"(a) $|G_d|: \tilde u \mapsto \tilde y$ and the limit")
 ax_a.legend(fontsize="small", loc="upper right")
-for k, c, ls, lab in (("base", style.wong(4), "--", "Base"),
-                      ("trained", style.wong(3), "-", r"Youla-$\gamma$REN, 8 epochs"),
-                      ("lti_lqg_known", style.wong(1), ":", "LTI LQG (known $m_p$)")):
-    ax_b.plot(masses, cost[k], ls, marker="o", ms=3, color=c, lw=1, label=lab)
+colour, ref_ls = style.METHOD_COLOURS, style.REFERENCE_LINESTYLE
+for k, ls, lab in (("base", ref_ls, "Base"),
+                   ("trained", "-", r"Youla-$\gamma$REN, 8 epochs"),
+                   ("lti_lqg_known", ref_ls, "LTI LQG (known $m_p$)")):
+    c = colour["youla" if k == "trained" else k]
+    ax_b.plot(masses, cost[k], ls, marker="o", ms=3, color=c, lw=1.2, label=lab)
 ax_b.set(xlabel="pole mass $m_p$ (kg)", ylabel="time-averaged cost",
          title="(b) cost over 3 episodes, same $x_0$ and noise")
 ax_b.legend(fontsize="small", loc="upper left")
 fig.savefig(OUT / "07_cartpole_loopshaping.png", dpi=110)
 print("saved", OUT / "07_cartpole_loopshaping.png")
+
+# %% [markdown]
+# ## Take-away
+#
+# With model uncertainty the innovations depend on Q, as in Example 1; a filtered,
+# Lipschitz-bounded Q restores a contracting closed loop at every mass (checked on a
+# grid of 43), by the small-gain condition of Proposition 2 and Remark 3. Youla pays off
+# here because G_d, the channel Q feeds back through, is far smaller than the Residual's
+# G, so Q may have far more gain.
+#
+# **Next:** Tutorial 8 turns the question around: which controllers can the Youla
+# parameterisation represent at all?

@@ -1,13 +1,18 @@
 # %% [markdown]
-# # Tutorial 8: the converse, every stabilising controller is a Youla parameter
+# # Tutorial 8: The converse, which controllers the Youla parameterisation contains
 #
-# Tutorial 3 showed that every contracting Q gives a stable Youla loop. The converse
-# (Sec. "Converse Results": Theorem 6, Corollaries 2 and 3, and Theorem 1, part 2) says
-# that little is lost: under the conditions of Theorem 6 (met, by Corollary 3, whenever
-# the base controller and observer have the certainty-equivalence form and K gives a
-# contracting, Lipschitz closed loop) K is the Youla controller of the *given* base
-# controller with some contracting Q = Q_K. So a search over contracting Q (e.g. RENs)
-# can reach every such K.
+# Tutorial 3 showed that on an LTI plant every contracting and Lipschitz Q gives a
+# stable Youla loop. The converse (Sec. VI, "Converse Results": Theorem 6 and
+# Corollaries 2 and 3) asks which controllers K are Youla controllers of the *given*
+# base controller and observer. Theorem 6 (with Assumption A4): if (a) the base
+# controller is contracting and Lipschitz and (b) K stabilises the observer (made
+# precise in section 3), then K is the Youla controller with some contracting and
+# Lipschitz Q = Q_K. By Corollary 3, (b) holds for every K that gives a contracting and
+# Lipschitz closed loop with the plant whenever the base controller and observer have
+# the certainty-equivalence form of eq. (35), as an LQG does; for LTI plants this gives
+# the converse, part 2 of Theorem 1. So searching over contracting and Lipschitz Q loses
+# none of these K, and RENs, which approximate such systems (Sec. VII-A, item 2), can
+# get close to any of them.
 #
 # The construction (Fig. 5, from the proof of Theorem 6): Q_K reads the innovation
 # ytilde and runs, inside itself,
@@ -19,27 +24,30 @@
 #
 # and outputs utilde = u - uhat'. If the copy starts where the Youla loop's observer
 # starts (xhat'_0 = xhat_0), it stays equal to it, so y' = y, uhat' = u_b, and the Youla
-# control u_b + utilde is exactly K's u. In this library the base controller's state is
-# the observer state, so the two copies coincide and Q_K's state is q = [xhat'; phi],
-# phi being K's state (`youla_ref/theory/converse.py`).
-# Run with `python tutorials/08_converse.py` (under 20 s, half of it importing python-control).
+# control u_b + utilde is exactly K's u. In this library the base controller is static
+# and reads the observer state, so the two copies coincide and Q_K's state is
+# q = [xhat'; phi], phi being K's state (`youla_ref/theory/converse.py`).
+#
+# **What you will see:** Q_K built by hand and in the library; the Youla loop with
+# Q = Q_K reproducing K's trajectories to round-off, and only a decaying transient when
+# the copy starts wrong; a certificate that Q_K contracts; and a destabilising K whose
+# Q_K does not.
+# Run from the repository root: `python tutorials/08_converse.py`.
 
 # %%
-from youla_ref import fast
-
-fast.configure()                                   # one BLAS thread (see README)
-
 from pathlib import Path
 
 import control
 import numpy as np
 import scipy.linalg
 
-from paper_figures import style                   # before pyplot: selects Agg
-import matplotlib.pyplot as plt
-from youla_ref import blocks, loop, models
+from paper_figures import style                   # before pyplot: selects the Agg backend
+from youla_ref import blocks, fast, loop, models
 from youla_ref.theory import converse
 
+import matplotlib.pyplot as plt
+
+fast.configure()  # one BLAS thread (docs/architecture.md); works after NumPy is imported
 np.set_printoptions(precision=4, suppress=True)
 OUT = Path(__file__).resolve().parent / "output"
 OUT.mkdir(exist_ok=True)
@@ -47,10 +55,11 @@ OUT.mkdir(exist_ok=True)
 # %% [markdown]
 # ## 1. The loop and a nonlinear controller K
 #
-# The plant and base LQG controller of tutorial 3 (unstable, eigenvalues 1.2 and 0.8).
-# K is a different, nonlinear, dynamic controller of the certainty-equivalence form of
-# Corollary 3: its own observer (gain L_K) and a feedback that is 1.5 times an LQR gain
-# near the origin and falls back to 1 times it far away,
+# The plant and base LQG controller of Tutorial 3 (unstable, eigenvalues 1.2 and 0.8).
+# K is a different, nonlinear, dynamic controller: its own observer (gain L_K) and a
+# feedback that is 1.5 times an LQR gain near the origin and falls back to 1 times it
+# far away (Corollary 3 puts no condition on K's form; the certainty-equivalence form
+# it asks for is the base LQG's),
 #
 #     phi+ = A phi + B u + L_K (y - C phi),     u = k(phi) = -K_K phi - 0.5 tanh(K_K phi).
 
@@ -170,11 +179,13 @@ assert du_wrong[0] > 1e-3 and du_wrong[-20:].max() < 1e-10, du_wrong[[0, -1]]
 #
 # Theorem 6 asks for (a) a contracting, Lipschitz base controller (u, y) -> uhat: here an
 # observer with A - L_b C Schur and a static gain; and (b) that K stabilises the
-# *observer*: the loop observer + K driven by ytilde is contracting. Q_K is that loop
-# in series with the base controller's copy, hence contracting. For an LTI observer the
-# loop of (b) is xhat'+ = A xhat' + B u + L_b ytilde, y' = C xhat' + ytilde: K in feedback
-# with the noise-free plant, ytilde entering as a disturbance. So K stabilising the
-# plant (contractively) is exactly condition (b) (Corollary 3).
+# *observer*: the loop observer + K driven by ytilde is contracting, and Lipschitz from
+# ytilde to [xhat'; u]. Q_K is that loop in series with the base controller's copy,
+# hence contracting and Lipschitz. For an LTI observer the loop of (b) is
+# xhat'+ = A xhat' + B u + L_b ytilde, y' = C xhat' + ytilde: K in feedback with the
+# noise-free plant, ytilde entering as a disturbance (w = L_b ytilde, v = ytilde). So K
+# stabilising the plant contractively implies condition (b): that is the proof of
+# Corollary 3.
 #
 # A certificate: for two states with the same ytilde, the difference obeys
 # dq+ = M_j dq with M_j = [[A, B G_j], [L_K C, A + B G_j - L_K C]], G_j = -(1 + 0.5 j) K_K,
@@ -203,6 +214,7 @@ dist = np.sqrt(np.einsum("tib,ij,tjb->t", dq, P, dq))               # |dq_t|_P
 bound = rate ** np.arange(horizon + 1) * dist[0]
 print(f"Q_K from two states: |dq_50|_P = {dist[50]:.1e} <= {bound[50]:.1e}")
 assert np.all(dist <= bound * (1 + 1e-9) + 1e-13 * dist[0]), "Q_K broke its certificate"
+assert dist[50] < 1e-6 * bound[50], "the measured distance should fall far below the bound"
 dist_e = np.linalg.norm(dq, axis=(1, 2))                            # Euclidean, for the plot
 bound_e = np.sqrt(np.linalg.cond(P)) * rate ** np.arange(horizon + 1) * dist_e[0]
 
@@ -212,8 +224,9 @@ bound_e = np.sqrt(np.linalg.cond(P)) * rate ** np.arange(horizon + 1) * dist_e[0
 # With twice K_K's gain and no tanh, K_bad (u = -2 K_K phi) does not stabilise the plant:
 # its loop matrix M(2) has spectral radius > 1. Its Q_K still reproduces it (the
 # identity is algebra), but condition (b) fails and Q_K is not contracting: two of its
-# trajectories under the same ytilde fly apart. No contracting Q, hence no REN, gives
-# K_bad, as Theorem 1 requires: its loop is not stable.
+# trajectories under the same ytilde fly apart. No contracting and Lipschitz Q, hence no
+# REN, gives K_bad: by Theorem 1 (part 1) its loop would then be contracting, and it
+# is not stable.
 
 # %%
 lin_bad = blocks.LinearSS(A - 2.0 * B @ K_K - L_K @ C, L_K, -2.0 * K_K, np.zeros((1, 1)))
@@ -234,34 +247,55 @@ print(f"K_bad: sr(M(2)) = {sr(M(2.0)):.2f}, sr(Q_K state matrix) = {sr(Aq):.2f},
 assert abs(sr(Aq) - sr(M(2.0))) < 1e-9 and sr(Aq) > 1, "Q_K's dynamics are K's loop"
 assert dist_bad[-1] > 1e6 * dist_bad[0], "Q_K of a destabilising K should not contract"
 
+# %% [markdown]
+# ## 5. Figure
+#
+# (a) K applied directly and the Youla loop with Q = Q_K, two noise realisations.
+# (b) Their control difference, with the observer copy started right and wrong.
+# (c) Two trajectories of Q_K under the same ytilde, with the certified bound, and the
+# same for K_bad.
+
 # %%
 style.apply_style()
-fig, axes = plt.subplots(1, 3, figsize=(9.0, 2.9))
+fig, axes = plt.subplots(1, 3, figsize=(9.6, 3.1))
 t = np.arange(horizon + 1)
 for b in range(2):                                      # two of the columns, 80 steps
-    axes[0].plot(t, direct.x[:, 0, b], color=style.wong(b + 1), lw=2.0, alpha=0.5,
+    axes[0].plot(t, direct.x[:, 0, b], color="0.6", lw=2.5,
                  label="K applied directly" if b == 0 else None)
-    axes[0].plot(t, youla.x[:, 0, b], color="black", lw=0.7, ls="--",
+    axes[0].plot(t, youla.x[:, 0, b], color=style.METHOD_COLOURS["youla"], lw=1.0, ls="--",
                  label=r"Youla loop, $\mathcal{Q} = \mathcal{Q}_K$" if b == 0 else None)
-axes[0].set(xlabel="time step t", ylabel=r"plant state $x_1$", title="trajectories", xlim=(0, 80))
-axes[0].legend(loc="upper right", fontsize=7)
+axes[0].set(xlabel="time step t", ylabel=r"plant state $x_1$", title="(a) trajectories",
+            xlim=(0, 80))
+axes[0].legend(loc="upper right", fontsize="small")
 axes[0].set_ylim(top=1.6 * np.abs(direct.x[:, 0]).max())
 floor = 1e-18                                           # exact zeros drawn at the floor
 axes[1].semilogy(t[:-1], np.maximum(np.abs(youla.u - direct.u).max(axis=(1, 2)), floor),
-                 color=style.wong(1), label=r"$|u_Y - u_K|$, $\hat{x}'_0 = \hat{x}_0$")
+                 color=style.wong(1), label=r"$\hat{x}'_0 = \hat{x}_0$")
 axes[1].semilogy(t[:-1], np.maximum(du_wrong, floor), color=style.wong(6),
-                 label=r"$|u_Y - u_K|$, $\hat{x}'_0 = \hat{x}_0 + 1$")
-axes[1].set(xlabel="time step t", ylabel="control difference", title="difference",
-            ylim=(1e-19, 1e4))
-axes[1].legend(loc="upper right", fontsize=7)
-axes[2].semilogy(t, np.maximum(dist_e, floor), color=style.wong(3),
+                 label=r"$\hat{x}'_0 = \hat{x}_0 + 1$")
+axes[1].set(xlabel="time step t", ylabel=r"control difference $|u_Y - u_K|$",
+            title="(b) Youla loop against K", ylim=(1e-19, 1e4))
+axes[1].legend(loc="upper right", fontsize="small")
+axes[2].semilogy(t, np.maximum(dist_e, floor), color=style.wong(1),
                  label=r"$\mathcal{Q}_K$, K stabilising")
-axes[2].semilogy(t, bound_e, color=style.wong(3), ls=":", label=r"certified bound")
+axes[2].semilogy(t, bound_e, color=style.wong(1), ls=":", label=r"its certified bound")
 axes[2].semilogy(t[:61], dist_bad, color=style.wong(6), label=r"$\mathcal{Q}_K$, $K_{bad}$")
 axes[2].set(xlabel="time step t", ylabel=r"$|q^a_t - q^b_t|$ (same $\tilde{y}$)",
-            title=r"contraction of $\mathcal{Q}_K$", ylim=(1e-18, 1e14))
-axes[2].legend(loc="upper right", fontsize=7)
+            title=r"(c) contraction of $\mathcal{Q}_K$", ylim=(1e-18, 1e14))
+axes[2].legend(loc="upper right", fontsize="small")
 for ax in axes:
     ax.grid(True)
 fig.savefig(OUT / "08_converse.png", dpi=120)
 print(f"saved {OUT / '08_converse.png'}")
+
+# %% [markdown]
+# ## Take-away
+#
+# The Youla parameterisation is not only safe but, under the conditions of Theorem 6, it
+# misses nothing: a controller that stabilises the observer is a Youla controller, with
+# its Q_K built from copies of the observer, of K and of the base controller. A
+# destabilising controller has a Q_K too, but not a contracting one.
+#
+# That ends the course. For more: `docs/architecture.md` (how the package is laid out),
+# `docs/notation.md` (every code name with its paper symbol), `docs/experiments.md` (the
+# settings of every figure) and `python -m paper_figures` (the paper's figures).
