@@ -781,7 +781,8 @@ def architecture(name: str, rng, ensemble: int | None = None, *, nx: int = 84,
     ``yr`` Youla-gammaREN (W2 on ytilde), ``lr`` linear Youla-gammaREN (nv = 0),
     ``nf`` Youla-gammaREN without filter, ``fr`` Residual-gammaREN (W2f on y),
     ``fl`` Residual-LSTM, ``bb_lstm`` / ``bb_mlp`` black-box (reconstruction, Fig 13).
-    Sizes default to the paper's; smaller ones keep the structure (tests, quick runs).
+    Sizes default to the authors' code's (the paper prints none); smaller ones keep the
+    structure (tests, quick runs).
     """
 
     def gamma_ren(n_x, n_v, gamma):
