@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from youla_ref import loop as cl
-from youla_ref import fast, models, runs, train
+from youla_ref import fast, models, runs, train, tree
 from youla_ref.systems import nonlinear as nl
 
 from .common import band, figure_main, figure_runner
@@ -36,20 +36,28 @@ HORIZON = nl.HORIZON                  # 200 steps = 10 s, one window per episode
 FIG7B_BATCH = 64
 
 
-def compute(scale: str) -> dict:
-    """Train the Youla-REN ensemble, evaluate the base cost and the (b) rollouts."""
+SAVE_EVERY = 50          # epochs between saves of the resumable run file
+
+
+def compute(scale: str, cache: Path) -> dict:
+    """Train the Youla-REN ensemble, evaluate the base cost and the (b) rollouts.
+
+    The training run is resumable: it is saved to ``<cache>/fig07_runs/<scale>.npz`` every
+    ``SAVE_EVERY`` epochs, and an interrupted command continues from the last save, with
+    the numbers of one uninterrupted run."""
     s = SETTINGS[scale]
     S = s["seeds"]
     t0 = time.perf_counter()
     task, policy = nl.task(), cl.Policy("youla")
     rngs = [np.random.default_rng(seed) for seed in range(S)]      # one training generator per seed
     theta0 = nl.policy_model(rngs, ensemble=S)                      # drawn first from each generator
-    test = train.TestSet(*nl.test_set(batch=s["test_batch"], horizon=HORIZON))
+    test = _test_set(s)
     config = train.TrainConfig(epochs=s["epochs"], batch=s["batch"], window=HORIZON,
                                episode=HORIZON, learning_rate=s["learning_rate"],
                                drop_fractions=s["drop_fractions"], test_every=s["test_every"])
-    state = train.train(task, policy, theta0, rngs, config, test, label="[fig7] ",
-                        **fast.TRAINING, callback=runs.Progress(config.epochs, "[fig7] "))
+    state = runs.train_resumable(Path(cache) / "fig07_runs" / f"{scale}.npz", task, policy,
+                                 theta0, rngs, config, test, save_every=SAVE_EVERY,
+                                 label="[fig7] ", **fast.TRAINING)
     # the base controller: the same closed-loop code with a zero policy (zero-output init,
     # docs/experiments.md)
     zero = models.zero_map(2, 1)
@@ -65,8 +73,37 @@ def compute(scale: str) -> dict:
         "u_youla": youla.u[:, 0, :], "x2_youla": youla.x[:-1, 1, :],
         "u_base": base.u[:, 0, :], "x2_base": base.x[:-1, 1, :],
         "u_max": np.array(nl.U_MAX), "wall_seconds": np.array(time.perf_counter() - t0),
+        "theta_seed0": tree.flatten(train.select_seed(state.theta, 0)),
+        # after the last update (the last in-training test comes before it)
+        "final_test_cost": train.test_cost(task, policy, state.theta, test, S,
+                                           prepare=fast.prepare),
         "config": dict(scale=scale, **{k: v for k, v in s.items()}, horizon=HORIZON),
     }
+
+
+def _test_set(s: dict) -> train.TestSet:
+    return train.TestSet(*nl.test_set(batch=s["test_batch"], horizon=HORIZON))
+
+
+def reference(results: dict) -> dict:
+    """The committed copy of the paper-scale results: the curves and the (b) rollouts in
+    single precision; seed 0's final parameters, from which :func:`reproduce` recomputes
+    its final test cost, and every seed's final test cost (``final_test_cost``, after the
+    last update) in double precision."""
+    out = dict(results)
+    for key in ("test_cost", "train_loss", "u_youla", "x2_youla", "u_base", "x2_base"):
+        out[key] = results[key].astype(np.float32)
+    return out
+
+
+def reproduce(results: dict, epochs=None) -> list[tuple]:
+    """``[(label, recomputed, stored)]``: seed 0's final test cost from its stored parameters."""
+    cfg = results["config"]
+    theta = tree.unflatten(nl.policy_model(np.random.default_rng(0)), results["theta_seed0"])
+    J = train.test_cost(nl.task(), cl.Policy("youla"), theta, _test_set(cfg), None,
+                        prepare=fast.prepare)
+    return [("seed 0, final test cost", np.atleast_1d(J),
+             np.atleast_1d(results["final_test_cost"][0]))]
 
 
 def _test_cost_of(task, model, test: train.TestSet) -> float:
@@ -148,7 +185,7 @@ def description(cfg: dict) -> str:
             f"(the authors' plot stops at 2000 of 2500 epochs).")
 
 
-run = figure_runner(NAME, compute, plot, trains=True)
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

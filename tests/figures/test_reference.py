@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from paper_figures import common, fig08_doyle
+from paper_figures import common, fig07_nonlinear, fig08_doyle
 
 REPO = Path(__file__).resolve().parents[2]
 REFERENCE = REPO / "paper_figures" / "reference"
 COMMITTED = sorted((REFERENCE / "results").glob("*_paper.npz"))
-BUDGET_BYTES = 3_500_000          # runs/ + results/ + the PNGs: about 3 MB in all
+BUDGET_BYTES = 3_000_000          # runs/ + results/: about 3 MB in all
 
 TINY8 = dict(fig08_doyle.SETTINGS["quick"], epochs=8, batch=4, window=50, episode=100,
              checkpoints=(2, 4), panel_epochs=(2, 4, 8), ref_batch=4, test_batch=3, average=2)
@@ -50,6 +50,18 @@ def test_paper_scale_writes_a_reference_that_redraws_and_reproduces(monkeypatch,
     assert [p.suffix for p in drawn] == [".pdf", ".png"]          # drawn, nothing computed
 
 
+def test_fig7_reference_reproduces_seed_0s_final_test_cost(monkeypatch, tmp_path):
+    tiny = dict(fig07_nonlinear.SETTINGS["quick"], seeds=2, epochs=4, batch=4, test_batch=4,
+                test_every=2, plot_epochs=4)
+    monkeypatch.setitem(fig07_nonlinear.SETTINGS, "paper", tiny)
+    monkeypatch.setattr(common, "REFERENCE_RESULTS", tmp_path / "reference")
+    fig07_nonlinear.run("paper", tmp_path / "figs", cache=tmp_path / "cache")
+    results = common.load_results(tmp_path / "reference" / "fig07_nonlinear_paper.npz")
+    assert results["test_cost"].dtype == np.float32                # the shrunken copy
+    _assert_reproduced(fig07_nonlinear, results)
+    assert (tmp_path / "cache" / "fig07_runs" / "paper.npz").exists()   # resumable run file
+
+
 def test_from_reference_needs_the_paper_scale():
     with pytest.raises(ValueError, match="paper scale"):
         fig08_doyle.run("quick", from_reference=True)
@@ -64,8 +76,9 @@ def test_committed_reference_reproduces_its_final_costs(path):
 
 
 def test_reference_folder_is_within_its_budget():
-    total = sum(p.stat().st_size for p in REFERENCE.rglob("*") if p.is_file())
-    assert total < BUDGET_BYTES, f"paper_figures/reference/ holds {total / 1e6:.2f} MB"
+    files = [p for d in ("runs", "results") for p in (REFERENCE / d).glob("*") if p.is_file()]
+    total = sum(p.stat().st_size for p in files)
+    assert total < BUDGET_BYTES, f"paper_figures/reference/ runs and results: {total / 1e6:.2f} MB"
 
 
 def test_cli_from_reference_without_a_reference_is_one_line(tmp_path):
