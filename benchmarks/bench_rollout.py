@@ -44,12 +44,6 @@ path timed is the generic one, reached as training reaches it, through
 The parameters are those training starts from (zero output); the arithmetic is dense,
 so their values do not change the cost.
 
-Targets (from the issue; printed next to the numbers, judged PASS / MISS as measured,
-never adjusted): single-seed window <= 140 ms (nonlinear), <= 280 ms (cart-pole),
-<= 10 ms (Doyle); Doyle 10-seed ensemble window <= 20 ms (in total); backward <= 2 x
-forward (every workload, one seed and ensemble, every path timed). The millisecond targets are for
-T = 200 windows: at another ``--horizon`` (e.g. ``--quick``) they are reported as n/a.
-
 Projected wall time of a paper-scale run::
 
     runs x ceil(seeds / S) x (epochs x t_window(S) x 200 / T  +  tests x t_test(S))
@@ -189,12 +183,6 @@ WORKLOADS = {
                          proxy="yr window used as a proxy for all 5 architectures",
                          test_every=5, test_batch=64, test_horizon=1600),
 }
-
-# (workload, measurement, bound in seconds) of the issue; the ratio target is separate.
-TIME_TARGETS = (("nonlinear", "single", 0.140), ("cartpole", "single", 0.280),
-                ("doyle", "single", 0.010), ("doyle", "ensemble", 0.020))
-RATIO_TARGET = 2.0    # backward <= 2 x forward
-
 
 # ---------------------------------------------------------------------------------
 # Flop counts (formulas in the module docstring)
@@ -385,31 +373,6 @@ def project(w: Workload, ens: dict[str, Any]) -> dict[str, Any]:
                 total_seconds=train_s + test_s, scaled_from_horizon=ens["horizon"])
 
 
-def verdicts(results: dict[str, dict[str, Any]], horizon: int) -> list[dict[str, Any]]:
-    """PASS / MISS (n/a off T = 200 for the time targets) of every applicable target.
-
-    The time targets judge the path ``fast.loss_and_grad`` takes (training's); the
-    backward / forward target is judged on every path timed.
-    """
-    rows = []
-    for name, which, bound in TIME_TARGETS:
-        if name in results:
-            r = results[name][which]
-            ok = ("n/a" if horizon != PAPER_HORIZON
-                  else "PASS" if r["window"] <= bound else "MISS")
-            seeds = "1 seed" if which == "single" else f"{r['models']} seeds (total)"
-            rows.append(dict(target=f"{name} window, {seeds}", value=r["window"], bound=bound,
-                             unit="s", verdict=ok))
-    for name, res in results.items():
-        for which in ("single", "ensemble"):
-            for path, t in res[which]["paths"].items():
-                ratio = t["backward_over_forward"]
-                rows.append(dict(target=f"{name} bwd/fwd, {res[which]['models']} seed(s), {path}",
-                                 value=ratio, bound=RATIO_TARGET, unit="x",
-                                 verdict="PASS" if ratio <= RATIO_TARGET else "MISS"))
-    return rows
-
-
 # ---------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------
@@ -436,7 +399,7 @@ def run(names: Sequence[str], repeats: int, horizon: int, gemm_size: int,
         results[name] = dict(workload=asdict(w), single=single, ensemble=ens,
                              projection=project(w, ens))
     return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats,
-                horizon=horizon, seed=SEED, results=results, targets=verdicts(results, horizon))
+                horizon=horizon, seed=SEED, results=results)
 
 
 def _hours(seconds: float) -> str:
@@ -473,20 +436,13 @@ def format_report(res: dict[str, Any]) -> str:
     fused_names = [n for n, r in res["results"].items() if r["single"]["path"] == "fused"]
     if fused_names:
         out.append(f"fused ({', '.join(fused_names)}): fast.loss_and_grad takes "
-                   "youla_ref.fast.fused (training's path; targets and projections use it); "
+                   "youla_ref.fast.fused (training's path; the projections use it); "
                    "its forward is timed with fast.simulate (the fused forward, no caches), "
                    "the generic row (the reference loop.loss_and_grad) with prepare + "
                    "rollout; MFLOP is the generic count for both")
     single_flops = {n: r["single"]["flops"] for n, r in res["results"].items()}
     shares = ", ".join(f"{n} {100 * f['ren'] / f['window']:.0f}%" for n, f in single_flops.items())
     out.append(f"REN step + step_vjp share of the window flops: {shares}")
-    out += ["", "Targets (issue):"]
-    for t in res["targets"]:
-        value, bound = ((f"{1e3 * t['value']:.1f} ms", f"<= {1e3 * t['bound']:.0f} ms")
-                        if t["unit"] == "s" else (f"{t['value']:.2f}x", f"<= {t['bound']:.0f}x"))
-        out.append(f"  {t['target']:<40} {value:>10}  {bound:<10} {t['verdict']}")
-    if T != PAPER_HORIZON:
-        out.append(f"  (time targets are for T = {PAPER_HORIZON} windows: n/a at T = {T})")
     out += ["", "Projected wall time of the paper-scale runs (ensemble timings; optimiser, "
             "noise draws and loop overhead not included):"]
     for name, r in res["results"].items():

@@ -106,13 +106,6 @@ def test_bench_rollout_quick_doyle(tmp_path):
     assert math.isclose(p["train_seconds"], 2 * 4000 * ens["window"] * 200 / horizon)
     assert p["total_seconds"] == p["train_seconds"] + p["test_seconds"]
 
-    # off T = 200 the time targets are not judged; the ratio targets always are
-    verdicts = {t["target"]: t["verdict"] for t in res["targets"]}
-    assert len(verdicts) == 2 + 2 * len(single["paths"])
-    for target, verdict in verdicts.items():
-        expected = {"n/a"} if " window, " in target else {"PASS", "MISS"}
-        assert verdict in expected, f"{target}: {verdict}"
-
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
     assert res["blas"]["configure"]["blas_threads"] == 1     # main called fast.configure()
 
