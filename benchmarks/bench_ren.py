@@ -243,6 +243,26 @@ def time_call(fn: Callable[[], Any], repeats: int, min_sample: float,
                 number=number, repeats=repeats)
 
 
+def time_interleaved(fns: dict[str, Callable[[], Any]], repeats: int,
+                     warmup: int = 1) -> dict[str, dict[str, float]]:
+    """Median, min and all samples of the seconds per call of each function of ``fns``,
+    one call of each per round for ``repeats`` rounds, so that a change in the load of a
+    shared machine falls on all of them alike (for calls of a second or more: one call
+    per sample)."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            samples[name].append(time.perf_counter() - start)
+    return {name: dict(median=float(np.median(s)), min=float(np.min(s)), repeats=repeats,
+                       samples=s)
+            for name, s in samples.items()}
+
+
 def dgemm_rate(size: int, repeats: int) -> dict[str, float]:
     """Median float64 ``(size, size) @ (size, size)`` rate, GFLOP/s (2 size^3 flops)."""
     rng = np.random.default_rng(SEED)

@@ -113,7 +113,8 @@ def test_bench_rollout_quick_doyle(tmp_path):
 def test_bench_cartpole_quick(tmp_path):
     bench = _load_bench("bench_cartpole")
     out = tmp_path / "cartpole.json"
-    res = bench.main(["--quick", "--architectures", "yr", "fl", "bb_mlp", "--json", str(out)])
+    res = bench.main(["--quick", "--architectures", "yr", "fl", "bb_mlp", "--reference",
+                      "--repeats", "2", "--json", str(out)])
     assert set(res["architectures"]) == {"yr", "fl", "bb_mlp"}
     assert res["machine"]["cpu"] and res["machine"]["cpus"] >= 1    # timings name the CPU
     assert res["machine"]["cpu"] in bench.format_report(res)
@@ -124,6 +125,15 @@ def test_bench_cartpole_quick(tmp_path):
     expected = (s["epochs"] * r["window_seconds"]
                 + (s["epochs"] // s["test_every"] + 1) * r["test_seconds"]) / 3600
     assert math.isclose(r["run_hours"], expected, rel_tol=1e-12)
+    # the floor (matrix products and tanh alone) beside the LSTM and MLP windows only
+    assert "floor_seconds" not in r and "reference_seconds" in r
+    for name in ("fl", "bb_mlp"):
+        r = res["architectures"][name]
+        assert r["floor_min"] <= r["floor_seconds"] and r["window_min"] <= r["window_seconds"]
+        assert math.isclose(r["window_over_floor"], r["window_min"] / r["floor_min"])
+        assert math.isclose(r["reference_run_hours"], r["run_hours"] + s["epochs"] * (
+            r["reference_seconds"] - r["window_seconds"]) / 3600, rel_tol=1e-9)
+    assert "window/floor" in bench.format_report(res)
     assert math.isclose(res["fig_13_hours"], 5 * res["architectures"]["bb_mlp"]["run_hours"])
     assert json.loads(out.read_text())["architectures"].keys() == res["architectures"].keys()
     assert res["blas"]["configure"]["blas_threads"] == 1     # main called fast.configure()

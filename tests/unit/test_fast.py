@@ -6,8 +6,15 @@
 - ``fast.fused``: the fused LTI closed loop equals the generic block-by-block loop
   (losses 1e-12, gradients 1e-9), and is refused where it does not apply (nonlinear
   plants, the known input eta).
+- ``fast.recurrent``: the LSTM and MLP windows in buffers equal the reference window
+  (loss, every gradient array, final state; 1e-12), one model and an ensemble, for
+  every architecture, with and without filters, per-sample and shared plants, short
+  horizons and reused buffers; their gradient passes central differences, and they
+  are refused where they do not apply.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -17,9 +24,9 @@ from hypothesis import strategies as st
 from _models import KINDS, make, ren_rollout_case
 from _profiles import examples
 from youla_ref import loop as cl
-from youla_ref import fast, models, ren, tree
+from youla_ref import blocks, fast, gradcheck, lstm, models, ren, tree
 from youla_ref.fast import equilibrium as feq
-from youla_ref.fast import fused
+from youla_ref.fast import fused, recurrent
 from youla_ref.systems import cartpole, doyle, nonlinear
 
 
@@ -160,7 +167,6 @@ def test_eta_takes_the_generic_path():
     """A loop with the known input eta (task matrices, or eta into the REN) is not fused:
     supports() says no, and fast.loss_and_grad / fast.simulate equal the reference to
     rounding (the in-place equilibrium loops), with Eta given and without (eta = 0)."""
-    import dataclasses
     rng = np.random.default_rng(4)
     task = doyle.task()
     nx, nu, nw, ny = task.plant.sizes
@@ -190,3 +196,145 @@ def test_eta_takes_the_generic_path():
     for grad_fn in (cl.loss_and_grad, fast.loss_and_grad):
         with pytest.raises(ValueError, match="nothing reads eta"):
             grad_fn(task, cl.Policy("youla"), theta, s0, W, V, Eta=Eta)
+
+
+# ---------------------------------------------------------------------------------
+# fast.recurrent: the LSTM / MLP windows in buffers
+# ---------------------------------------------------------------------------------
+
+def _recurrent_case(name, ensemble, *, task=None, policy=None, horizon=23, batch=5, seed=0):
+    """(task, policy, theta, state0, W, V): a cart-pole LSTM or MLP policy of small
+    sizes, its parameters and carried state made generic (random, not the zero-output
+    start), per-sample masses unless ``task`` says otherwise."""
+    rng = np.random.default_rng(seed)
+    S = ensemble or 1
+    rngs = [np.random.default_rng(seed + 1 + s) for s in range(S)]
+    default_policy, theta = cartpole.architecture(
+        name, rngs if ensemble else rngs[0], ensemble=ensemble, nh=7, widths=(9, 8),
+        delays=3)
+    theta = tree.tree_map(lambda a: a + 0.3 * rng.standard_normal(a.shape), theta)
+    policy = policy or default_policy
+    task = task or cartpole.task(cartpole.masses(batch))
+    lead = () if ensemble is None else (ensemble,)
+    nx, _, nw, ny = task.plant.sizes
+    x0 = rng.standard_normal(lead + (nx, batch))
+    state0 = cl.initial_state(task, policy, theta, x0)
+    state0 = tree.tree_map(lambda a: a + 0.1 * rng.standard_normal(a.shape), state0)
+    W = 0.1 * rng.standard_normal((horizon,) + lead + (nw, batch))
+    V = 0.1 * rng.standard_normal((horizon,) + lead + (ny, batch))
+    return task, policy, theta, state0, W, V
+
+
+def _assert_window_equal(ref, got):
+    """Loss, every gradient array and every field of the final state to 1e-12."""
+    (l1, g1, s1), (l2, g2, s2) = ref, got
+    _close(l2, l1)
+    assert [n for n, _ in tree.leaves(g1)] == [n for n, _ in tree.leaves(g2)]
+    for (_, a), (_, b) in zip(tree.leaves(g1), tree.leaves(g2)):
+        assert b.shape == a.shape
+        _close(b, a)
+    for f in ("x", "xhat", "s2", "q", "s1"):
+        assert getattr(s2, f).shape == getattr(s1, f).shape
+        _close(getattr(s2, f), getattr(s1, f))
+
+
+@pytest.mark.parametrize("name", ["fl", "bb_lstm", "bb_mlp"])
+@pytest.mark.parametrize("ensemble", [None, 3])
+def test_recurrent_window_equals_the_reference(name, ensemble):
+    """The window buffers of the Residual-LSTM and the black-box LSTM and MLP equal the
+    reference window (loss, gradient, final state) to 1e-12, one model and an ensemble;
+    fast.loss_and_grad takes them, and so does the last-window loss divisor."""
+    task, policy, theta, s0, W, V = _recurrent_case(name, ensemble)
+    assert recurrent.supports(task, policy, theta)
+    ref = cl.loss_and_grad(task, policy, theta, s0, W, V)
+    got = recurrent.loss_and_grad(task, policy, theta, s0, W, V)
+    _assert_window_equal(ref, got)
+    dispatched = fast.loss_and_grad(task, policy, theta, s0, W, V)
+    for (_, a), (_, b) in zip(tree.leaves(dispatched[1]), tree.leaves(got[1])):
+        np.testing.assert_array_equal(a, b)                  # fast takes this path
+    _assert_window_equal(cl.loss_and_grad(task, policy, theta, s0, W, V, loss_divisor=800),
+                         fast.loss_and_grad(task, policy, theta, s0, W, V, loss_divisor=800))
+
+
+@pytest.mark.parametrize("name, architecture, filtered", [
+    ("fl", "youla", True), ("fl", "residual", True), ("bb_mlp", "youla", True),
+    ("bb_mlp", "residual", False), ("bb_lstm", "blackbox", True)])
+@pytest.mark.parametrize("ensemble", [None, 2])
+def test_recurrent_window_other_loops(name, architecture, filtered, ensemble):
+    """Any architecture, with the cart-pole's W2 filters and a first-order W1 (states in
+    both filters), and a shared plant (one mass) as well as one per sample."""
+    W2 = cartpole.w2_youla() if architecture == "youla" else cartpole.w2_residual()
+    W1 = blocks.LinearSS(np.array([[0.5]]), np.array([[1.0]]), np.array([[0.25]]),
+                         np.array([[1.0]]))
+    policy = cl.Policy(architecture, W2=W2 if filtered else None,
+                       W1=W1 if filtered else None)
+    for task in (cartpole.task(cartpole.masses(4)), cartpole.task(0.2)):
+        case = _recurrent_case(name, ensemble, task=task, policy=policy, batch=4)
+        assert recurrent.supports(*case[:3])
+        _assert_window_equal(cl.loss_and_grad(*case), recurrent.loss_and_grad(*case))
+
+
+@pytest.mark.parametrize("name", ["bb_lstm", "bb_mlp"])
+@pytest.mark.parametrize("horizon", [1, 2, 5])
+def test_recurrent_window_short_horizons(name, horizon):
+    case = _recurrent_case(name, 2, horizon=horizon, batch=3)
+    _assert_window_equal(cl.loss_and_grad(*case), recurrent.loss_and_grad(*case))
+
+
+def test_recurrent_window_buffers_carry_nothing_between_windows():
+    """The buffers are reused between windows of one shape: a window of other parameters
+    and another state, after one of other shapes and before one of the same shapes, is
+    still the reference's; and nothing returned points into the buffers."""
+    first = _recurrent_case("bb_lstm", 2, seed=1)
+    other_shape = _recurrent_case("bb_lstm", 2, seed=2, batch=3)
+    second = _recurrent_case("bb_lstm", 2, seed=3)
+    got_first = recurrent.loss_and_grad(*first)
+    kept = tree.copy(got_first[1]), tree.copy(got_first[2])
+    recurrent.loss_and_grad(*other_shape)
+    _assert_window_equal(cl.loss_and_grad(*second), recurrent.loss_and_grad(*second))
+    for a, b in zip(tree.leaves(kept[0]) + tree.leaves(kept[1]),
+                    tree.leaves(got_first[1]) + tree.leaves(got_first[2])):
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_recurrent_gradient_central_differences():
+    """The fast window's gradient itself against central differences of its loss."""
+    task, policy, theta, s0, W, V = _recurrent_case("fl", None, horizon=8, batch=3)
+    _, grad, _ = recurrent.loss_and_grad(task, policy, theta, s0, W, V)
+    err, _, _ = gradcheck.directional_error(
+        lambda th: float(recurrent.loss_and_grad(task, policy, th, s0, W, V)[0]), grad, theta,
+        np.random.default_rng(4))
+    assert err < 1e-6
+    task, policy, theta, s0, W, V = _recurrent_case("bb_mlp", 2, horizon=8, batch=3)
+    _, grad, _ = recurrent.loss_and_grad(task, policy, theta, s0, W, V)
+    err, _, _ = gradcheck.directional_error(
+        lambda th: float(recurrent.loss_and_grad(task, policy, th, s0, W, V)[0].sum()), grad,
+        theta, np.random.default_rng(5))
+    assert err < 1e-6
+
+
+def test_recurrent_is_refused_where_it_does_not_apply_and_checks_its_inputs():
+    task, policy, theta, s0, W, V = _recurrent_case("bb_lstm", None)
+    ren_policy, ren_theta = cartpole.architecture("yr", np.random.default_rng(0), nx=3, nv=2)
+    assert not recurrent.supports(task, ren_policy, ren_theta)
+    assert not recurrent.supports(nonlinear.task(), policy, theta)       # nonlinear plant
+    assert not recurrent.supports(task, cl.Policy("blackbox", eta_to_model=True), theta)
+    two_axes = tree.tree_map(lambda a: np.broadcast_to(a, (2, 2) + a.shape).copy(), theta)
+    assert not recurrent.supports(task, policy, two_axes)
+    # with the known input eta, fast.loss_and_grad is the reference loop
+    eta_policy = cl.Policy("blackbox", eta_to_model=True)
+    eta_theta = lstm.init(2, 7, 1, np.random.default_rng(1), zero_output=False)
+    eta_s0 = cl.initial_state(task, eta_policy, eta_theta, s0.x)
+    Eta = np.random.default_rng(2).standard_normal((W.shape[0], 1, W.shape[-1]))
+    _assert_window_equal(cl.loss_and_grad(task, eta_policy, eta_theta, eta_s0, W, V, Eta=Eta),
+                         fast.loss_and_grad(task, eta_policy, eta_theta, eta_s0, W, V, Eta=Eta))
+    # the entry checks of the reference
+    bad = cl.LoopState(**{**{f: getattr(s0, f) for f in ("x", "xhat", "s2", "q", "s1")},
+                          "q": np.full_like(s0.q, np.nan)})
+    for fn in (cl.loss_and_grad, recurrent.loss_and_grad):
+        with pytest.raises(ValueError, match="state0.q has non-finite entries"):
+            fn(task, policy, theta, bad, W, V)
+        with pytest.raises(ValueError, match="W must have shape"):
+            fn(task, policy, theta, s0, W[:, :2], V)
+        with pytest.raises(ValueError, match="LSTM field A"):
+            fn(task, policy, dataclasses.replace(theta, A=theta.A[:-1]), s0, W, V)

@@ -9,7 +9,8 @@ test suite call it).
 name                        what it is
 =========================== ===========================================================
 :func:`loss_and_grad`       :func:`youla_ref.loop.loss_and_grad`, through the fused LTI
-                            loop (:mod:`.fused`) when it applies, else the reference
+                            loop (:mod:`.fused`) or the LSTM / MLP window buffers
+                            (:mod:`.recurrent`) when one applies, else the reference
 :func:`simulate`            :func:`youla_ref.loop.simulate`, the same way
 :func:`prepare`             :func:`youla_ref.models.prepare`, with a REN stepping through
                             the row-loop equilibrium layer (:mod:`.equilibrium`)
@@ -27,22 +28,25 @@ from typing import Any
 import numpy as np
 
 from .. import loop
-from . import equilibrium, fused
+from . import equilibrium, fused, recurrent
 from .equilibrium import FastREN, prepare
 
 __all__ = ["prepare", "loss_and_grad", "simulate", "TRAINING", "FastREN", "configure",
            "blas_threads", "loaded_openblas",
-           "equilibrium", "fused"]
+           "equilibrium", "fused", "recurrent"]
 
 
 def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop.LoopState,
                   W: np.ndarray, V: np.ndarray, loss_divisor: int | None = None, *,
                   Eta: np.ndarray | None = None):
     """:func:`youla_ref.loop.loss_and_grad` (same arguments and results), through the
-    fused LTI loop when :func:`fused.supports` the task, policy and parameters and there
-    is no known input ``Eta``; otherwise the reference path itself."""
+    fused LTI loop when :func:`fused.supports` the task, policy and parameters, through
+    the LSTM / MLP window buffers when :func:`recurrent.supports` them, in both cases
+    only without a known input ``Eta``; otherwise the reference path itself."""
     if Eta is None and fused.supports(task, policy, theta):
         return fused.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
+    if Eta is None and recurrent.supports(task, policy, theta):
+        return recurrent.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     return loop.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor, Eta=Eta,
                               prepare=prepare)
 
