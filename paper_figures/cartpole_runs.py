@@ -43,7 +43,7 @@ from youla_ref import fast, models, train
 from youla_ref.runs import train_resumable
 from youla_ref.systems import cartpole as cp
 
-from .common import SCALES, HelpFormatter, cache_dir, check_scale, running_average
+from .common import SCALES, HelpFormatter, cache_dir, cache_help, check_scale, running_average
 
 MAIN_ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl")    # creation and training order
 BLACK_BOX = ("bb_mlp", "bb_lstm")
@@ -522,8 +522,7 @@ def command_line() -> argparse.ArgumentParser:
     parser.add_argument("--no-black-box", action="store_true",
                         help="only the five main architectures (yr, lr, nf, fr, fl)")
     parser.add_argument("--cache", type=Path, default=None,
-                        help="folder for the resumable run files (default: $YOULA_REF_CACHE, "
-                             f"else $XDG_CACHE_HOME/youla-ref, else ~/.cache/youla-ref; now {cache_dir()})")
+                        help="folder for the resumable run files " + cache_help())
     parser.add_argument("--write-summaries", action="store_true",
                         help="write paper_figures/reference/runs/<scale>_<key>.json for every "
                              "saved run among the keys (none given: all); train nothing")

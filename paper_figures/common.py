@@ -41,7 +41,7 @@ PAPER_TIME = ("Warning: --scale paper trains as in the paper, on a 2-core machin
 
 __all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "REFERENCE_RESULTS", "PAPER_TIME", "cache_dir", "MissingResults",
            "HelpFormatter", "check_scale", "save_results", "load_results", "figure_runner", "figure_main",
-           "add_common_options", "drawn_figure", "band", "moving_average", "running_average"]
+           "add_common_options", "cache_help", "drawn_figure", "band", "moving_average", "running_average"]
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -170,9 +170,13 @@ def add_common_options(parser: argparse.ArgumentParser) -> None:
                              "paper_figures/reference/results/ (minutes, no training; "
                              "implies --scale paper)")
     parser.add_argument("--cache", type=Path, default=None,
-                        help=f"folder for results and resumable training runs (default: "
-                             f"${CACHE_ENV}, else $XDG_CACHE_HOME/youla-ref, else "
-                             f"~/.cache/youla-ref; now {cache_dir()})")
+                        help="folder for results and resumable training runs " + cache_help())
+
+
+def cache_help() -> str:
+    """The ``--cache`` default, as both figure commands' help texts state it."""
+    return (f"(default: ${CACHE_ENV}, else $XDG_CACHE_HOME/youla-ref, else "
+            f"~/.cache/youla-ref; now {cache_dir()})")
 
 
 def drawn_figure(name: str, save: Callable[[Path], list[Path]], description: str):

@@ -70,8 +70,7 @@ def compute(scale: str) -> dict:
     k = s["panel_seed"]
     test = doyle.fig8b_test_draw(batch=s["test_batch"], horizon=3 * s["episode"])
     one_zero = train.select_seed(zero, k)
-    curve = lambda tk, arch, theta: running_average(                              # noqa: E731
-        _rollout(tk, arch, theta, test.x0, test.W, test.V).g.mean(axis=-1))
+    curve = lambda tk, arch, theta: _panel_curve(tk, arch, theta, test)            # noqa: E731
     panels = {"youla": [], "residual": []}
     panel_theta = {"youla": [], "residual": []}         # seed k's parameters, flattened
     for epoch in s["panel_epochs"]:
@@ -129,10 +128,14 @@ def reproduce(results: dict, epochs: tuple[int, ...] | None = None) -> list[tupl
             continue
         for arch in ("youla", "residual"):
             theta = tree.unflatten(like, results[f"panel_theta_{arch}"][i])
-            g = _rollout(task, arch, theta, test.x0, test.W, test.V).g.mean(axis=-1)
-            out.append((f"{arch}, epoch {epoch}", running_average(g)[index],
+            out.append((f"{arch}, epoch {epoch}", _panel_curve(task, arch, theta, test)[index],
                         results[f"panel_{arch}"][i]))
     return out
+
+
+def _panel_curve(task, arch, theta, test) -> np.ndarray:
+    """One (b) curve: the running time-average of the batch-mean stage cost on ``test``."""
+    return running_average(_rollout(task, arch, theta, test.x0, test.W, test.V).g.mean(axis=-1))
 
 
 def _rollout(task, arch, theta, x0, W, V):
