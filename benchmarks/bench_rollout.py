@@ -132,6 +132,7 @@ import argparse
 import json
 import math
 import sys
+from functools import partial
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -142,6 +143,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits besi
 
 from bench_ren import (blas_report, dgemm_rate, format_machine, machine_report,  # noqa: E402
                        step_flops, step_vjp_flops, time_call)
+from numpy_floor import call_overhead, calls_per_step, ren_floor  # noqa: E402
 
 from youla_ref import blocks, fast, models, train  # noqa: E402
 from youla_ref import loop as cl  # noqa: E402
@@ -322,7 +324,7 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
              window_flops(task, policy, theta.config, w.batch, horizon).items()}
     timed = paths(task, policy, theta)
 
-    def rollout(prepare) -> None:
+    def rollout(prepare, W, V) -> None:
         m, _ = prepare(theta)
         cl.rollout(task, policy, m, state0, W, V)
 
@@ -333,14 +335,23 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
         # rollout).
         default = path == timed[0]
         loss_and_grad = fast.loss_and_grad if default else cl.loss_and_grad
-        if path == "generic":
-            forward = lambda: rollout(fast.prepare if default else models.prepare)  # noqa: E731
-        else:
-            forward = lambda: fast.simulate(task, policy, theta, state0, W, V)  # noqa: E731
-        window = time_call(lambda: loss_and_grad(task, policy, theta, state0, W, V),
-                           repeats, min_sample, warmup=1)["median"]
-        fwd = time_call(forward, repeats, min_sample, warmup=1)["median"]
+
+        def forward_of(T: int):
+            if path == "generic":
+                prep = partial(fast.window.prepare, horizon=T, batch=W.shape[-1]) if default \
+                    else models.prepare
+                return lambda: rollout(prep, W[:T], V[:T])
+            return lambda: fast.simulate(task, policy, theta, state0, W[:T], V[:T])
+
+        def window_of(T: int):
+            return lambda: loss_and_grad(task, policy, theta, state0, W[:T], V[:T])
+
+        window = time_call(window_of(horizon), repeats, min_sample, warmup=1)["median"]
+        fwd = time_call(forward_of(horizon), repeats, min_sample, warmup=1)["median"]
+        calls_fwd = calls_per_step(forward_of)
+        calls_bwd = calls_per_step(window_of) - calls_fwd
         return dict(window=window, forward=fwd, backward=window - fwd,
+                    calls_per_step_forward=calls_fwd, calls_per_step_backward=calls_bwd,
                     backward_over_forward=(window - fwd) / fwd,
                     window_per_seed=window / models_n, forward_per_seed=fwd / models_n,
                     forward_is="prepare + rollout" if path == "generic" else "simulate",
@@ -350,6 +361,8 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
     out = dict(models=models_n, horizon=horizon, flops=flops, path=timed[0],
                paths={path: timings(path) for path in timed}, test=None)
     out["window"] = out["paths"][timed[0]]["window"]
+    out["floor"] = ren_floor(m, horizon, W.shape[-1], max(repeats, 3))
+    out["window_over_floor"] = out["window"] / out["floor"]
     if ensemble is not None and w.test_every:
         steps = min(horizon, w.test_horizon)
         tx0, tW, tV = draw(w, rngs, ensemble, w.test_batch, steps)
@@ -386,6 +399,7 @@ def run(names: Sequence[str], repeats: int, horizon: int, gemm_size: int,
     """
     blas = blas_report(configured)
     gemm = dgemm_rate(gemm_size, max(repeats, 3))
+    overhead = call_overhead()
     results = {}
     for name in names:
         w = WORKLOADS[name]
@@ -398,8 +412,8 @@ def run(names: Sequence[str], repeats: int, horizon: int, gemm_size: int,
                 t["fraction_of_dgemm"] = t["gflops_window"] / gemm["gflops"]
         results[name] = dict(workload=asdict(w), single=single, ensemble=ens,
                              projection=project(w, ens))
-    return dict(machine=machine_report(), blas=blas, dgemm=gemm, repeats=repeats,
-                horizon=horizon, seed=SEED, results=results)
+    return dict(machine=machine_report(), blas=blas, dgemm=gemm, call_overhead=overhead,
+                repeats=repeats, horizon=horizon, seed=SEED, results=results)
 
 
 def _hours(seconds: float) -> str:
@@ -413,7 +427,8 @@ def format_report(res: dict[str, Any]) -> str:
            f"BLAS {blas['library']}: {blas['threads']} thread(s) in effect "
            f"[{blas['threads_source']}]; {blas['setting']}",
            f"dgemm reference ({g['size']}^2 float64): {g['gflops']:.1f} GFLOP/s "
-           f"(best sample {g['gflops_best']:.1f})",
+           f"(best sample {g['gflops_best']:.1f}); one NumPy call (np.add, 32 numbers, "
+           f"out=): {1e9 * res['call_overhead']:.0f} ns",
            f"closed-loop windows of T = {T} steps; medians over {res['repeats']} samples "
            f"after a warm-up; seed {res['seed']}; flop count in the module docstring", "",
            "Times in ms. window = loss_and_grad (prepare + rollout + BPTT + prepare_vjp): "
@@ -421,7 +436,8 @@ def format_report(res: dict[str, Any]) -> str:
            "fused one; forward = prepare + rollout (generic path); backward = window - forward"]
     head = (f"{'workload':<10} {'seeds':>5} {'path':>7} | {'forward':>8} {'window':>8} "
             f"{'backward':>8} {'bwd/fwd':>7} | {'fwd/seed':>8} {'win/seed':>8} | "
-            f"{'MFLOP':>8} {'GF/s fwd':>8} {'GF/s win':>8} {'%gemm':>6}")
+            f"{'MFLOP':>8} {'GF/s fwd':>8} {'GF/s win':>8} {'%gemm':>6} | "
+            f"{'calls/step':>11} | {'floor':>7} {'win/floor':>9}")
     out += [head, "-" * len(head)]
     for name, r in res["results"].items():
         for s in (r["single"], r["ensemble"]):
@@ -432,7 +448,10 @@ def format_report(res: dict[str, Any]) -> str:
                     f"{1e3 * t['backward']:>8.1f} {t['backward_over_forward']:>7.2f} | "
                     f"{1e3 * t['forward_per_seed']:>8.1f} {1e3 * t['window_per_seed']:>8.1f} | "
                     f"{s['flops']['window'] / 1e6:>8.1f} {t['gflops_forward']:>8.2f} "
-                    f"{t['gflops_window']:>8.2f} {100 * t['fraction_of_dgemm']:>5.1f}%")
+                    f"{t['gflops_window']:>8.2f} {100 * t['fraction_of_dgemm']:>5.1f}% | "
+                    f"{t['calls_per_step_forward']:>5.0f} {t['calls_per_step_backward']:>5.0f} | "
+                    + (f"{1e3 * s['floor']:>7.1f} {t['window'] / s['floor']:>9.2f}"
+                       if path == s["path"] else f"{'':>7} {'':>9}"))
     fused_names = [n for n, r in res["results"].items() if r["single"]["path"] == "fused"]
     if fused_names:
         out.append(f"fused ({', '.join(fused_names)}): fast.loss_and_grad takes "
@@ -440,6 +459,10 @@ def format_report(res: dict[str, Any]) -> str:
                    "its forward is timed with fast.simulate (the fused forward, no caches), "
                    "the generic row (the reference loop.loss_and_grad) with prepare + "
                    "rollout; MFLOP is the generic count for both")
+    out.append("calls/step = NumPy calls per step, forward and backward (benchmarks/"
+               "numpy_floor.py: call and operator opcodes in youla_ref's frames); floor = the "
+               "REN's unavoidable work alone (neuron loops, one composite product each way "
+               "per step, one parameter product per window), same shapes and process")
     single_flops = {n: r["single"]["flops"] for n, r in res["results"].items()}
     shares = ", ".join(f"{n} {100 * f['ren'] / f['window']:.0f}%" for n, f in single_flops.items())
     out.append(f"REN step + step_vjp share of the window flops: {shares}")

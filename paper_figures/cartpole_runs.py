@@ -194,7 +194,7 @@ def best_controller(scale: str, key: str, cache: Path | str | None = None,
                     progress=print) -> tuple[cl.Policy, Any]:
     """(policy, prepared seed-2 model) of a trained run (training it first if needed)."""
     policy, state = trained(scale, key, cache, progress)
-    return policy, fast.prepare(best_model(scale, state))[0]
+    return policy, fast.prepare_forward(best_model(scale, state))[0]
 
 
 def test_curves(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
@@ -475,7 +475,7 @@ def episode_costs(scale: str, key: str, m_p: float | None = None,
     policy, state = trained(scale, key, cache, None)
     out = []
     for i in range(len(s["seeds"])):
-        model = fast.prepare(train.select_seed(state.theta, i))[0]
+        model = fast.prepare_forward(train.select_seed(state.theta, i))[0]
         g = rollout_costs(policy, model, data).mean(axis=-1)            # (T,)
         out.append(g.reshape(n_ep, s["episode"]).mean(axis=1))
     return np.array(out)

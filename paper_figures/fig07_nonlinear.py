@@ -76,7 +76,7 @@ def compute(scale: str, cache: Path) -> dict:
         "theta_seed0": tree.flatten(train.select_seed(state.theta, 0)),
         # after the last update (the last in-training test comes before it)
         "final_test_cost": train.test_cost(task, policy, state.theta, test, S,
-                                           prepare=fast.prepare),
+                                           prepare=fast.prepare_forward),
         "config": dict(scale=scale, **{k: v for k, v in s.items()}, horizon=HORIZON),
     }
 
@@ -101,7 +101,7 @@ def reproduce(results: dict, epochs=None) -> list[tuple]:
     cfg = results["config"]
     theta = tree.unflatten(nl.policy_model(np.random.default_rng(0)), results["theta_seed0"])
     J = train.test_cost(nl.task(), cl.Policy("youla"), theta, _test_set(cfg), None,
-                        prepare=fast.prepare)
+                        prepare=fast.prepare_forward)
     return [("seed 0, final test cost", np.atleast_1d(J),
              np.atleast_1d(results["final_test_cost"][0]))]
 
@@ -113,7 +113,7 @@ def _test_cost_of(task, model, test: train.TestSet) -> float:
 
 
 def _rollout(task, policy, theta, data, prepared: bool):
-    m = theta if prepared else fast.prepare(theta)[0]
+    m = theta if prepared else fast.prepare_forward(theta)[0]
     state0 = cl.initial_state(task, policy, m, data.x0)
     return cl.simulate(task, policy, m, state0, data.W, data.V, prepared=True)
 

@@ -40,7 +40,7 @@ import numpy as np
 from .arrays import T  # re-exported: blocks.T is the ensemble-safe transpose
 
 __all__ = ["T", "apply", "apply_T", "LinearSS", "LinearPlant", "LinearObserver",
-           "BaseController", "QuadraticCost", "identity_filter", "as_matrix",
+           "BaseController", "QuadraticCost", "IdentityFilter", "identity_filter", "as_matrix",
            "from_statespace"]
 
 
@@ -103,11 +103,23 @@ class LinearSS:
         return s_bar, e_bar
 
 
+class IdentityFilter(LinearSS):
+    """The identity on m signals (no filter): 0 states, r = e. Its step passes its
+    input through (what A s + B e and C s + D e give with 0 states and D = I, exactly, for
+    finite e) instead of forming four products with empty or identity matrices."""
+
+    def step(self, s: np.ndarray, e: np.ndarray):
+        return s, e, EmptyCache()
+
+    def step_vjp(self, s_next_bar: np.ndarray, r_bar: np.ndarray, cache: EmptyCache):
+        return s_next_bar, r_bar
+
+
 @functools.lru_cache(maxsize=None)
-def identity_filter(m: int = 1) -> LinearSS:
+def identity_filter(m: int = 1) -> IdentityFilter:
     """The identity (no filter) on m signals: 0 states, r = e. Memoised: it is immutable
     and the closed loop asks for it at every step."""
-    return LinearSS(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.eye(m))
+    return IdentityFilter(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.eye(m))
 
 
 def from_statespace(sys: Any) -> LinearSS:

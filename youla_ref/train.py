@@ -184,7 +184,7 @@ def train(task: loop.Task, policy: loop.Policy, theta0: Any,
         with its signature, e.g. :func:`youla_ref.fast.loss_and_grad` (faster, the same
         numbers to rounding)
     prepare : parameters -> evaluable model for the tests, :func:`youla_ref.models.prepare`
-        or :func:`youla_ref.fast.prepare` (``**fast.TRAINING`` passes both fast ones)
+        or :func:`youla_ref.fast.prepare_forward` (``**fast.TRAINING`` passes both fast ones)
     nonfinite : ``"raise"`` (default) or ``"skip"`` (the black-box runs): a seed whose
         loss or gradient is not finite keeps its parameters and Adam moments for that
         epoch, and (epoch, seed index) is appended to ``state.skipped``. The Adam step

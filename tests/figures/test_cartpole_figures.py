@@ -9,7 +9,7 @@ import pytest
 from paper_figures import (cartpole_runs, common, fig10_cartpole, fig11_trajectories,
                            fig12_ablation, fig13_blackbox)
 from youla_ref import loop as cl
-from youla_ref import train, tree
+from youla_ref import fast, train, tree
 from youla_ref.systems import cartpole as cp
 
 TINY = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
@@ -38,7 +38,7 @@ def test_architectures_train_as_if_sequential_with_one_continuing_generator(tiny
     policy, theta0, _ = cartpole_runs.initial(tiny, "lr")
     sequential = train.train(cartpole_runs.task(tiny), policy, theta0,
                              train.generators(yr.rng_states), cartpole_runs.config(tiny, "lr"),
-                             cartpole_runs.test_set(tiny))
+                             cartpole_runs.test_set(tiny), **fast.TRAINING)   # as the runs train
     np.testing.assert_array_equal(tree.flatten(lr.theta), tree.flatten(sequential.theta))
     np.testing.assert_array_equal(np.array(lr.test_cost), np.array(sequential.test_cost))
 

@@ -6,6 +6,10 @@
 - ``fast.fused``: the fused LTI closed loop equals the generic block-by-block loop
   (losses 1e-12, gradients 1e-9), and is refused where it does not apply (nonlinear
   plants, the known input eta).
+- ``fast.window``: a REN stepping through window buffers equals the reference window
+  (loss, every gradient array, final state; 1e-12) in the nonlinear, cart-pole and
+  Doyle loops, for every REN kind and activation, one model and an ensemble; its
+  gradient passes central differences; misuse is refused.
 - ``fast.recurrent``: the LSTM and MLP windows in buffers equal the reference window
   (loss, every gradient array, final state; 1e-12), one model and an ensemble, for
   every architecture, with and without filters, per-sample and shared plants, short
@@ -15,6 +19,7 @@
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import numpy as np
 import pytest
@@ -24,9 +29,9 @@ from hypothesis import strategies as st
 from _models import KINDS, make, ren_rollout_case
 from _profiles import examples
 from youla_ref import loop as cl
-from youla_ref import blocks, fast, gradcheck, lstm, models, ren, tree
+from youla_ref import blocks, fast, gradcheck, lstm, models, ren, train, tree
 from youla_ref.fast import equilibrium as feq
-from youla_ref.fast import fused, recurrent
+from youla_ref.fast import fused, recurrent, window
 from youla_ref.systems import cartpole, doyle, nonlinear
 
 
@@ -41,20 +46,26 @@ def _close(a, b, tol=1e-12):
 
 @settings(max_examples=examples(40), deadline=None)
 @given(nv=st.integers(0, 40), batch=st.integers(1, 6), ensemble=st.sampled_from([None, 3]),
-       activation=st.sampled_from(ren.ACTIVATIONS), seed=st.integers(0, 2**31 - 1))
-def test_row_loop_equals_reference(nv, batch, ensemble, activation, seed):
+       activation=st.sampled_from(ren.ACTIVATIONS), block=st.sampled_from([1, 3, 7, 32]),
+       seed=st.integers(0, 2**31 - 1))
+def test_row_loop_equals_reference(nv, batch, ensemble, activation, block, seed):
+    """The blocked loops (blocks of 1, 3, 7 and the default 32 neurons), for one D11 and
+    for an ensemble, equal the reference loops to 1e-12; a plan is reused call after call."""
     rng = np.random.default_rng(seed)
     lead = () if ensemble is None else (ensemble,)
     D11 = np.tril(rng.standard_normal(lead + (nv, nv)) / max(nv, 1) ** 0.5, -1)
     D11 = D11 + np.triu(rng.standard_normal(lead + (nv, nv)), 0)     # never read
     b = rng.standard_normal(lead + (nv, batch))
     w_ref, c_ref = ren.equilibrium(D11, b, activation)
-    w_fast, c_fast = feq.equilibrium(D11, b, activation, feq.substitution(D11))
+    plan = feq.substitution(D11, block)
+    w_fast, c_fast = feq.equilibrium(D11, b, activation, plan)
     _close(w_fast, w_ref)
     _close(c_fast.v, c_ref.v)
     w_bar = rng.standard_normal(w_ref.shape)
-    _close(feq.equilibrium_input_vjp(w_bar, c_fast, feq.substitution(D11)),
-           ren.equilibrium_input_vjp(w_bar, c_ref))
+    _close(feq.equilibrium_input_vjp(w_bar, c_fast, plan), ren.equilibrium_input_vjp(w_bar, c_ref))
+    w_again, _ = feq.equilibrium(D11, 2.0 * b, activation, plan)      # the plan, reused
+    _close(w_again, ren.equilibrium(D11, 2.0 * b, activation)[0])
+    _close(w_fast, w_ref)                                              # results are not views
     layer = feq.layer(D11)
     w_l, c_l = layer.solve(D11, b, activation)
     _close(w_l, w_ref)
@@ -196,6 +207,148 @@ def test_eta_takes_the_generic_path():
     for grad_fn in (cl.loss_and_grad, fast.loss_and_grad):
         with pytest.raises(ValueError, match="nothing reads eta"):
             grad_fn(task, cl.Policy("youla"), theta, s0, W, V, Eta=Eta)
+
+
+def test_equilibrium_shares_a_d11_over_an_ensemble_of_inputs():
+    """A single D11 with inputs of an ensemble (a broadcast), and a plan of another lead."""
+    rng = np.random.default_rng(11)
+    D11 = np.tril(rng.standard_normal((9, 9)) / 3, -1)
+    b = rng.standard_normal((2, 9, 4))
+    w_ref, c_ref = ren.equilibrium(D11, b, "tanh")
+    w, c = feq.equilibrium(D11, b, "tanh", feq.substitution(D11))
+    _close(w, w_ref)
+    w_bar = rng.standard_normal(w.shape)
+    _close(feq.equilibrium_input_vjp(w_bar, c, feq.substitution(D11)),
+           ren.equilibrium_input_vjp(w_bar, c_ref))
+    with pytest.raises(ValueError, match="block must be >= 1"):
+        feq.substitution(D11, 0)
+
+
+# ---------------------------------------------------------------------------------
+# fast.window: a REN's training window in buffers
+# ---------------------------------------------------------------------------------
+
+def _ren_window_case(system, kind, ensemble, *, activation="tanh", horizon=17, batch=4, seed=0):
+    """(task, policy, theta, state0, W, V) of a small REN policy (random parameters, not the
+    zero-output start, and a random carried state) in a system's loop."""
+    rng = np.random.default_rng(seed)
+    lead = () if ensemble is None else (ensemble,)
+    if system == "cartpole":
+        task = cartpole.task(cartpole.masses(batch))
+        policy, _ = cartpole.architecture("yr", rng, nx=3, nv=2)      # with its filter W2
+    else:
+        task = {"nonlinear": nonlinear.task, "doyle": doyle.task}[system]()
+        policy = cl.Policy("youla")
+    nx, nu, nw, ny = task.plant.sizes
+    n_in = cl.filter_or_identity(policy.W2, ny).sizes[2]
+    kw = {} if ensemble is None else {"ensemble": ensemble}
+    theta = make(kind, n_in, 3, 37, nu, seed=seed, perturb=0.3, activation=activation,
+                 **kw)                                       # nv = 37: two blocks of neurons
+    x0 = rng.standard_normal(lead + (nx, batch))
+    state0 = cl.initial_state(task, policy, theta, x0)
+    state0 = tree.tree_map(lambda a: a + 0.1 * rng.standard_normal(a.shape), state0)
+    W = 0.1 * rng.standard_normal((horizon,) + lead + (nw, batch))
+    V = 0.1 * rng.standard_normal((horizon,) + lead + (ny, batch))
+    return task, policy, theta, state0, W, V
+
+
+def _window_loss_and_grad(task, policy, theta, state0, W, V, **kw):
+    return cl.loss_and_grad(task, policy, theta, state0, W, V, **kw, prepare=partial(
+        window.prepare, horizon=W.shape[0], batch=W.shape[-1]))
+
+
+@pytest.mark.parametrize("system", ["nonlinear", "cartpole", "doyle"])
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("ensemble", [None, 2])
+def test_ren_window_equals_the_reference(system, kind, ensemble):
+    """A REN stepping through window buffers, in the nonlinear, the cart-pole (per-sample
+    plants, with the filter W2) and Doyle's loop, equals the reference window (loss, every
+    gradient array, final state) to 1e-12; fast.loss_and_grad takes it where the loop is not
+    fused, and so does the last-window loss divisor."""
+    case = _ren_window_case(system, kind, ensemble)
+    ref = cl.loss_and_grad(*case)
+    got = _window_loss_and_grad(*case)
+    _assert_window_equal(ref, got)
+    if system != "doyle":                                   # Doyle's loop is fused
+        dispatched = fast.loss_and_grad(*case)
+        for (_, a), (_, b) in zip(tree.leaves(dispatched[1]), tree.leaves(got[1])):
+            np.testing.assert_array_equal(a, b)
+    _assert_window_equal(cl.loss_and_grad(*case, loss_divisor=300),
+                         _window_loss_and_grad(*case, loss_divisor=300))
+
+
+@pytest.mark.parametrize("activation", ["relu", "identity"])
+def test_ren_window_other_activations_and_horizons(activation):
+    for horizon in (1, 2, 9):
+        case = _ren_window_case("nonlinear", "contracting", 2, activation=activation,
+                                horizon=horizon, batch=3)
+        _assert_window_equal(cl.loss_and_grad(*case), _window_loss_and_grad(*case))
+
+
+def test_ren_window_gradient_central_differences():
+    """The window's gradient itself against central differences of its loss."""
+    task, policy, theta, s0, W, V = _ren_window_case("nonlinear", "lipschitz", None,
+                                                     horizon=6, batch=3)
+    _, grad, _ = fast.loss_and_grad(task, policy, theta, s0, W, V)
+    err, _, _ = gradcheck.directional_error(
+        lambda th: float(fast.loss_and_grad(task, policy, th, s0, W, V)[0]), grad, theta,
+        np.random.default_rng(4))
+    assert err < 1e-6
+
+
+@pytest.mark.parametrize("system", ["nonlinear", "cartpole"])
+@pytest.mark.parametrize("ensemble", [None, 3])
+def test_forward_window_simulates_as_the_reference(system, ensemble):
+    """fast.simulate and the tests of training (fast.TRAINING's prepare) step a REN as a
+    forward-only window: every signal equal to the reference to 1e-12, for two batch
+    sizes one after the other with one prepared model (nonlinear); it has no adjoint."""
+    task, policy, theta, s0, W, V = _ren_window_case(system, "lipschitz", ensemble)
+    a = cl.simulate(task, policy, theta, s0, W, V)
+    b = fast.simulate(task, policy, theta, s0, W, V)
+    for f in ("x", "xhat", "u", "y", "g"):
+        _close(getattr(b, f), getattr(a, f))
+    m, _ = fast.TRAINING["prepare"](theta)
+    assert isinstance(m, window.RENWindow) and not m.record
+    for batch in (4, 2) if system == "nonlinear" else (4,):     # cart-pole: one mass per column
+        sub = cl.LoopState(**{f: getattr(s0, f)[..., :batch] for f in ("x", "xhat", "s2", "q", "s1")})
+        c = cl.simulate(task, policy, m, sub, W[..., :batch], V[..., :batch], prepared=True)
+        _close(c.g, a.g[..., :batch])
+    with pytest.raises(RuntimeError, match="no adjoint"):
+        m.step_vjp(0, None, None)
+    test = train.TestSet(*((s0.x, W, V) if ensemble is None else (s0.x[0], W[:, 0], V[:, 0])))
+    _close(train.test_cost(task, policy, theta, test, ensemble, prepare=fast.prepare_forward),
+           train.test_cost(task, policy, theta, test, ensemble))
+
+
+def test_ren_window_buffers_and_misuse():
+    """Buffers are reused between windows of one shape and nothing returned points into
+    them; a window whose buffers a newer one took, a step past the end and a per-step
+    parameter cotangent (fold=False) are refused with a message."""
+    first = _ren_window_case("cartpole", "contracting", 2, seed=1)
+    other_shape = _ren_window_case("cartpole", "contracting", 2, seed=2, batch=3)
+    second = _ren_window_case("cartpole", "contracting", 2, seed=3)
+    got_first = _window_loss_and_grad(*first)
+    kept = tree.copy(got_first[1]), tree.copy(got_first[2])
+    _window_loss_and_grad(*other_shape)
+    _assert_window_equal(cl.loss_and_grad(*second), _window_loss_and_grad(*second))
+    for a, b in zip(tree.leaves(kept[0]) + tree.leaves(kept[1]),
+                    tree.leaves(got_first[1]) + tree.leaves(got_first[2])):
+        np.testing.assert_array_equal(a[1], b[1])
+    e, x0, U = ren_rollout_case("contracting", None)
+    old = window.RENWindow(e, 2, x0.shape[-1])
+    old.step(x0, U[0])
+    new = window.RENWindow(e, 2, x0.shape[-1])
+    with pytest.raises(RuntimeError, match="taken by a newer window"):
+        old.step(x0, U[1])
+    new.step(x0, U[0])
+    new.step(x0, U[1])
+    with pytest.raises(RuntimeError, match="past its end"):
+        new.step(x0, U[1])
+    task, policy, theta, s0, W, V = _ren_window_case("nonlinear", "contracting", None)
+    with pytest.raises(ValueError, match="sums a whole window"):
+        _window_loss_and_grad(task, policy, theta, s0, W, V, fold=False)
+    with pytest.raises(ValueError, match="horizon >= 1"):
+        window.RENWindow(e, 0, 3)
 
 
 # ---------------------------------------------------------------------------------

@@ -10,11 +10,15 @@ name                        what it is
 =========================== ===========================================================
 :func:`loss_and_grad`       :func:`youla_ref.loop.loss_and_grad`, through the fused LTI
                             loop (:mod:`.fused`) or the LSTM / MLP window buffers
-                            (:mod:`.recurrent`) when one applies, else the reference
+                            (:mod:`.recurrent`) when one applies, else the generic loop
+                            with a REN in window buffers (:mod:`.window`)
 :func:`simulate`            :func:`youla_ref.loop.simulate`, the same way
 :func:`prepare`             :func:`youla_ref.models.prepare`, with a REN stepping through
-                            the row-loop equilibrium layer (:mod:`.equilibrium`)
-:data:`TRAINING`            both, for ``train.train(..., **fast.TRAINING)``
+                            the blocked equilibrium loops (:mod:`.equilibrium`)
+:func:`prepare_forward`     the same for forward rollouts only (tests, simulations): a
+                            REN as a forward-only window (:mod:`.window`), no adjoint
+:data:`TRAINING`            ``loss_and_grad`` and ``prepare_forward`` (the tests), for
+                            ``train.train(..., **fast.TRAINING)``
 :func:`configure`           one BLAS thread and glibc malloc tuning for this process
 =========================== ===========================================================
 """
@@ -23,17 +27,19 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
+from functools import partial
 from typing import Any
 
 import numpy as np
 
-from .. import loop
-from . import equilibrium, fused, recurrent
+from .. import loop, ren
+from . import equilibrium, fused, recurrent, window
 from .equilibrium import FastREN, prepare
+from .window import prepare_forward
 
-__all__ = ["prepare", "loss_and_grad", "simulate", "TRAINING", "FastREN", "configure",
+__all__ = ["prepare", "prepare_forward", "loss_and_grad", "simulate", "TRAINING", "FastREN", "configure",
            "blas_threads", "loaded_openblas",
-           "equilibrium", "fused", "recurrent"]
+           "equilibrium", "fused", "recurrent", "window"]
 
 
 def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop.LoopState,
@@ -41,12 +47,17 @@ def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop
                   Eta: np.ndarray | None = None):
     """:func:`youla_ref.loop.loss_and_grad` (same arguments and results), through the
     fused LTI loop when :func:`fused.supports` the task, policy and parameters, through
-    the LSTM / MLP window buffers when :func:`recurrent.supports` them, in both cases
-    only without a known input ``Eta``; otherwise the reference path itself."""
+    the LSTM / MLP window buffers when :func:`recurrent.supports` them (in both cases
+    only without a known input ``Eta``), with a REN as a :class:`window.RENWindow` in the
+    generic loop otherwise; other models take the reference path itself."""
     if Eta is None and fused.supports(task, policy, theta):
         return fused.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     if Eta is None and recurrent.supports(task, policy, theta):
         return recurrent.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
+    if isinstance(theta, ren.DirectREN) and isinstance(W, np.ndarray) and W.ndim >= 3:
+        horizon, batch = W.shape[0], W.shape[-1]
+        return loop.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor, Eta=Eta,
+                                  prepare=partial(window.prepare, horizon=horizon, batch=batch))
     return loop.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor, Eta=Eta,
                               prepare=prepare)
 
@@ -54,15 +65,17 @@ def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop
 def simulate(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop.LoopState,
              W: np.ndarray, V: np.ndarray, prepared: bool = False, *,
              Eta: np.ndarray | None = None) -> loop.Trajectory:
-    """:func:`youla_ref.loop.simulate`, through the fused LTI loop when it applies."""
+    """:func:`youla_ref.loop.simulate`, through the fused LTI loop when it applies, else
+    with a REN as a forward-only :class:`window.RENWindow` (:func:`prepare_forward`)."""
     if not prepared and Eta is None and fused.supports(task, policy, theta):
         return fused.simulate(task, policy, theta, state0, W, V)
-    m = theta if prepared else prepare(theta)[0]
+    m = theta if prepared else prepare_forward(theta)[0]
     return loop.simulate(task, policy, m, state0, W, V, prepared=True, Eta=Eta)
 
 
-# The speed layer's training functions: ``train.train(..., **fast.TRAINING)``.
-TRAINING = dict(loss_and_grad=loss_and_grad, prepare=prepare)
+# The speed layer's training functions: ``train.train(..., **fast.TRAINING)`` (its
+# ``prepare`` serves the tests only, which are forward rollouts).
+TRAINING = dict(loss_and_grad=loss_and_grad, prepare=prepare_forward)
 
 
 _BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")

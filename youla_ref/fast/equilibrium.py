@@ -1,23 +1,27 @@
-"""The equilibrium layer as an in-place row loop: the speed path of :mod:`youla_ref.ren`.
+"""The equilibrium layer as a blocked, in-place row loop: the speed path of :mod:`youla_ref.ren`.
 
 The reference :func:`youla_ref.ren.equilibrium` evaluates neuron i as
-``w_i = sigma(D11[i, :i] @ w[:i] + v_in_i)`` (three NumPy calls per neuron) and its VJP by
-back substitution. Here the same two loops cost two calls per neuron and no
-temporaries: the row slices of ``D = D11 + I`` and ``D11^T + I`` are built once per
-window (:class:`Substitution`), ``w`` starts as a copy of ``v_in`` so that the unit
-diagonal adds v_in_i, and every result is written in place. Measured with
-benchmarks/bench_fast.py (``--workloads nonlinear cartpole --repeats 3``, on a shared
-2 x Intel(R) Xeon(R) Processor @ 2.00GHz, BLAS 1 thread), the fast / reference time ratio is
+``w_i = sigma(D11[i, :i] @ w[:i] + v_in_i)`` (three NumPy calls and two temporaries per
+neuron) and its VJP by back substitution. The loop over neurons is sequential, and its
+work per neuron is tiny (nv = 128 neurons, 32-64 batch columns), so what it costs is the
+number of NumPy calls and the length of the products. Here, for one D11 (a
+:class:`Substitution`, built once per window):
 
-    workload (nx/nv, batch)         one equilibrium + VJP   200-step rollout + BPTT
-    nonlinear (16/128 tanh, 32)
-        1 model                     0.39                    0.42
-        10-model ensemble           0.70                    0.51
-    cart-pole (84/128 relu, 64)
-        1 model                     0.44                    0.79
-        6-model ensemble            0.82                    0.71
+* **two calls per neuron, no temporaries:** the work arrays start as a copy of v_in
+  (forward) or w_bar (VJP), and with the unit diagonal of D = D11 + I the term v_in_i
+  (w_bar_i) is summed inside the product, ``v_i = D[i, :i+1] @ w[:i+1]``; the result is
+  written in place by ``ndarray.dot(..., out=)`` and the ufunc sigma(out=);
+* **every view built once:** the row slices of D and D^T and the views of the work
+  arrays that each neuron reads and writes are made once per batch shape and reused,
+  step after step (slicing them anew costs about as much as the products);
+* **blocks of neurons:** the neurons are taken in blocks of ``block`` (32 by default);
+  everything a block reads from earlier blocks (later ones in the VJP) is one matrix
+  product, so the per-neuron products are at most ``block`` long;
+* sigma'(v) is one call per step, from w: tanh' = 1 - w^2, relu' = [w > 0]
+  (= [v > 0], since relu(v) > 0 exactly when v > 0).
 
-Equal to the reference to rounding (tests/unit/test_fast.py).
+Measured with ``python benchmarks/bench_fast.py`` (its docstring has the table); equal
+to the reference to rounding (``tests/unit/test_fast.py``, 1e-12).
 
 :func:`layer` bundles both loops for one D11 as a :class:`youla_ref.ren.EquilibriumLayer`,
 which :func:`youla_ref.ren.step` accepts; :class:`FastREN` is an explicit REN that steps
@@ -33,167 +37,216 @@ import numpy as np
 from .. import models, ren
 from ..arrays import T
 
-__all__ = ["Substitution", "substitution", "equilibrium", "equilibrium_input_vjp", "layer",
-           "FastREN", "prepare"]
+__all__ = ["BLOCK", "Substitution", "substitution", "sigma_prime", "equilibrium", "equilibrium_input_vjp",
+           "layer", "FastREN", "prepare"]
 
-
-class Substitution(NamedTuple):
-    """Row slices of D = D11 + I and Dt = D11^T + I used by the neuron loops.
-
-    They depend only on D11, so a rollout builds them once (:func:`substitution`) and
-    every step reuses them; slicing 2 x nv rows per step is measurable at nv = 128.
-    """
-
-    D_rows: list         # D[..., i:i+1, :i+1] (2-D: D[i, :i+1])
-    Dt_rows: list        # Dt[..., i:i+1, i:]  (2-D: Dt[i, i:])
-
-
-def substitution(D11: np.ndarray, transpose: bool = True) -> Substitution:
-    """The :class:`Substitution` of a strictly lower-triangular D11 (..., nv, nv).
-
-    ``transpose=False`` leaves ``Dt_rows`` as None (a forward-only step does not need
-    them; :func:`equilibrium_vjp` builds them when they are missing).
-    """
-    nv = D11.shape[-1]
-    D = _unit_diagonal(D11)      # row i is read only up to column i
-    if D11.ndim == 2:
-        D_rows = [D[i, :i + 1] for i in range(nv)]
-    else:
-        D_rows = [D[..., i:i + 1, :i + 1] for i in range(nv)]
-    return Substitution(D_rows, _transposed_rows(D11) if transpose else None)
-
-
-def _transposed_rows(D11: np.ndarray) -> list:
-    nv = D11.shape[-1]
-    Dt = _unit_diagonal(T(D11))  # row i = column i of D11, read from column i on
-    if D11.ndim == 2:
-        return [Dt[i, i:] for i in range(nv)]
-    return [Dt[..., i:i + 1, i:] for i in range(nv)]
-
-
-def _sigma_out(activation: str):
-    """(ufunc, second operand) for sigma, chosen once outside the neuron loop.
-
-    Calling the ufunc directly avoids a Python wrapper per neuron: tanh is
-    ``tanh(v)``, relu is ``maximum(v, 0.0)``, identity is ``positive(v)`` (a copy).
-    """
-    if activation == "tanh":
-        return np.tanh, None
-    if activation == "relu":
-        return np.maximum, 0.0
-    return np.positive, None
+BLOCK = 32      # neurons per block (nv = 128: 32 and 64 are within a few % of each other)
 
 
 def _unit_diagonal(M: np.ndarray) -> np.ndarray:
-    """A copy of M with its diagonal set to 1 (over the last two axes).
+    """A contiguous copy of M with its diagonal set to 1 (over the last two axes).
 
-    The loops below read only the diagonal and the strict lower triangle of D11 (the
-    upper triangle of its transpose), so the rest is left as it is, never masked.
+    The loops read only the diagonal and the strict lower triangle of D11 (the upper
+    triangle of its transpose), so the rest is left as it is, never masked.
     """
-    out = np.array(M, dtype=np.float64, copy=True)
+    out = np.array(M, dtype=np.float64, copy=True, order="C")
     idx = np.arange(M.shape[-1])
     out[..., idx, idx] = 1.0
     return out
+
+
+class _Work(NamedTuple):
+    """Work arrays of one batch shape and their per-neuron views (built once)."""
+
+    w: np.ndarray        # (*lead, nv, B): v_in, overwritten by w
+    v: np.ndarray        # (*lead, nv, B): the pre-activations
+    g: np.ndarray        # (*lead, nv, B): w_bar, overwritten by v_bar
+    J: np.ndarray        # (*lead, nv, B): sigma'(v)
+    acc: np.ndarray      # (*lead, nv, B): the VJP's per-neuron products
+    tmp: list            # per block (*lead, b, B): the product with the other blocks
+    fwd: list            # per block: (w block, w before it, [(product by row i of D,
+                         #                                      w slice, v_i, w_i)])
+    bwd: list            # per block, last first: (g block, g after it, [(product by
+                         #                   row i of Dt, g slice, acc, J_i, g_i)])
+
+
+class Substitution:
+    """The blocked neuron loops of one strictly lower-triangular D11 (*lead, nv, nv).
+
+    Built once per window (:func:`layer`); the work arrays and their views are made at
+    the first call with a batch shape and kept for the next calls.
+    """
+
+    def __init__(self, D11: np.ndarray, block: int = BLOCK):
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        self.D11 = D11
+        self.lead, self.nv = D11.shape[:-2], D11.shape[-1]
+        self.D = _unit_diagonal(D11)                    # row i read up to column i
+        self.Dt = _unit_diagonal(T(D11))                # row i read from column i on
+        self.bounds = [(b0, min(b0 + block, self.nv)) for b0 in range(0, self.nv, block)]
+        # the products with the other blocks: D11[b0:b1, :b0] and D11[b1:, b0:b1]^T
+        self.before = [np.ascontiguousarray(D11[..., b0:b1, :b0]) for b0, b1 in self.bounds]
+        self.after = [np.ascontiguousarray(T(D11[..., b1:, b0:b1])) for b0, b1 in self.bounds]
+        self._work: dict = {}
+
+    def forward(self, work: _Work, activation: str) -> None:
+        """The forward loop in place: ``work.w`` holds v_in on entry and w on exit,
+        ``work.v`` the pre-activations v."""
+        matmul = np.matmul
+        if activation == "tanh":
+            sigma, second = np.tanh, None
+        elif activation == "relu":
+            sigma, second = np.maximum, 0.0
+        else:
+            sigma, second = np.positive, None
+        for (w_block, w_before, rows), G, tmp in zip(work.fwd, self.before, work.tmp):
+            if w_before.shape[-2]:
+                matmul(G, w_before, out=tmp)
+                np.add(w_block, tmp, out=w_block)
+            # product_i(w_slice, out=v_i) is D_i.dot (one model) or matmul by D_i
+            if second is None:
+                for product_i, w_slice, v_i, w_i in rows:
+                    product_i(w_slice, out=v_i)
+                    sigma(v_i, out=w_i)
+            else:
+                for product_i, w_slice, v_i, w_i in rows:
+                    product_i(w_slice, out=v_i)
+                    sigma(v_i, second, out=w_i)
+
+    def backward(self, work: _Work) -> None:
+        """The back substitution in place: ``work.g`` holds w_bar on entry and v_bar on
+        exit; ``work.J`` must hold sigma'(v)."""
+        matmul, multiply = np.matmul, np.multiply
+        for (g_block, g_after, rows), Gt, tmp in zip(work.bwd, reversed(self.after),
+                                                     reversed(work.tmp)):
+            if g_after.shape[-2]:
+                matmul(Gt, g_after, out=tmp)
+                np.add(g_block, tmp, out=g_block)
+            for product_i, g_slice, acc, J_i, g_i in rows:
+                product_i(g_slice, out=acc)
+                multiply(acc, J_i, out=g_i)
+
+    def work(self, batch: int) -> _Work:
+        """The work arrays for ``batch`` columns (made once)."""
+        if batch not in self._work:
+            self._work[batch] = self._make_work(batch)
+        return self._work[batch]
+
+    def _make_work(self, batch: int) -> _Work:
+        lead, nv = self.lead, self.nv
+        w, v, g, J, acc = (np.empty(lead + (nv, batch)) for _ in range(5))
+        if not lead:                    # rows are 1-D views; ndarray.dot has no dispatch
+            def row(a, i):
+                return a[i]
+
+            def D_row(M, i, a, b):
+                return M[i, a:b].dot
+        else:                           # (*lead, 1, n) rows; the matmul ufunc by the row
+            def row(a, i):
+                return a[..., i:i + 1, :]
+
+            def D_row(M, i, a, b):
+                return partial(np.matmul, M[..., i:i + 1, a:b])
+        tmp, fwd, bwd = [], [], []
+        for b0, b1 in self.bounds:
+            tmp.append(np.empty(lead + (b1 - b0, batch)))
+            fwd.append((w[..., b0:b1, :], w[..., :b0, :],
+                        [(D_row(self.D, i, b0, i + 1), w[..., b0:i + 1, :], row(v, i), row(w, i))
+                         for i in range(b0, b1)]))
+        for b0, b1 in reversed(self.bounds):
+            bwd.append((g[..., b0:b1, :], g[..., b1:, :],
+                        [(D_row(self.Dt, i, i, b1), g[..., i:b1, :], row(acc, i), row(J, i), row(g, i))
+                         for i in reversed(range(b0, b1))]))
+        return _Work(w, v, g, J, acc, tmp, fwd, bwd)
+
+
+def sigma_prime(activation: str, w: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """sigma'(v) from w = sigma(v), written into ``out``: tanh' = 1 - w^2, relu' = [w > 0]
+    (= [v > 0]: relu(v) > 0 exactly when v > 0), identity' = 1."""
+    if activation == "tanh":
+        np.multiply(w, w, out=out)
+        np.subtract(1.0, out, out=out)
+    elif activation == "relu":
+        np.greater(w, 0.0, out=out)
+    else:
+        out[...] = 1.0
+    return out
+
+
+def substitution(D11: np.ndarray, block: int = BLOCK) -> Substitution:
+    """The :class:`Substitution` of D11 (*lead, nv, nv), strictly lower triangular."""
+    return Substitution(D11, block)
+
+
+def _plan_for(D11: np.ndarray, lead: tuple, plan: Substitution | None) -> Substitution:
+    """``plan``, or one for D11 broadcast to ``lead`` (a shared D11 over an ensemble of
+    inputs: built here, once per call)."""
+    if plan is not None and plan.lead == lead:
+        return plan
+    D = D11 if D11.shape[:-2] == lead else np.broadcast_to(D11, lead + D11.shape[-2:])
+    return Substitution(D, plan.bounds[0][1] if plan is not None and plan.bounds else BLOCK)
 
 
 def equilibrium(D11: np.ndarray, v_in: np.ndarray, activation: str = "tanh",
                 plan: Substitution | None = None):
     """Solve w = sigma(D11 w + v_in) exactly by forward substitution over neurons.
 
-    D11 is strictly lower triangular, so neuron i only reads neurons j < i:
-    ``v_i = sum_{j<i} D11[i, j] w_j + v_in_i, w_i = sigma(v_i)``. The loop over i is
-    inherently sequential; each iteration acts on the whole batch (and ensemble).
-
-    Implementation (why it looks like this): the work per neuron is tiny, so the cost is
-    the number of NumPy calls per neuron. The array ``w`` starts as a copy of ``v_in``;
-    when neuron i is evaluated, rows ``w[:i]`` already hold w_0..w_{i-1} and row ``w[i]``
-    still holds v_in_i, so with D = D11 + I (unit diagonal)
-    ``v_i = D[i, :i+1] @ w[:i+1]`` is one product, and ``w[i] = sigma(v_i)`` overwrites
-    v_in_i. Two calls per neuron, no temporaries.
+    Neuron i reads only neurons j < i: ``v_i = sum_{j<i} D11[i, j] w_j + v_in_i``,
+    ``w_i = sigma(v_i)``. Block by block (module docstring): the block's rows of ``w``
+    first get ``D11[b0:b1, :b0] @ w[:b0]`` added to v_in (one product), then each
+    neuron i of the block is ``v_i = D[i, b0:i+1] @ w[b0:i+1]`` (D = D11 + I: row i of
+    ``w`` still holds its input) and ``w_i = sigma(v_i)``, in place.
 
     Parameters
     ----------
     D11 : (..., nv, nv), only the strict lower triangle is read.
     v_in : (..., nv, batch) neuron input C1 x + D12 u + bv
-    plan : optional ``substitution(D11)``, precomputed once per rollout.
+    plan : optional ``substitution(D11)``, made once per rollout.
 
     Returns
     -------
-    w : (..., nv, batch)
+    w : (..., nv, batch), a new array
     cache : EquilibriumCache (holds the pre-activations v for the VJP)
     """
-    nv = v_in.shape[-2]
-    sigma, second = _sigma_out(activation)
-    plan = substitution(D11, transpose=False) if plan is None else plan
-    D_rows = plan.D_rows
-    if v_in.shape[:-2] == D11.shape[:-2] and v_in.dtype == np.float64:
-        lead, w = v_in.shape[:-2], v_in.copy()    # the common case, without broadcasting
-    else:
-        lead = np.broadcast_shapes(D11.shape[:-2], v_in.shape[:-2])
-        w = np.array(np.broadcast_to(v_in, lead + v_in.shape[-2:]), dtype=np.float64,
-                     copy=True)
-    v = np.empty_like(w)
-    if not lead:
-        # rows are contiguous: w[i] is a cheap view
-        v_rows, w_rows = list(v), list(w)
-        for i in range(nv):
-            np.dot(D_rows[i], w[:i + 1], out=v_rows[i])
-            if second is None:
-                sigma(v_rows[i], out=w_rows[i])
-            else:
-                sigma(v_rows[i], second, out=w_rows[i])
-    else:
-        for i in range(nv):
-            vi = v[..., i:i + 1, :]
-            np.matmul(D_rows[i], w[..., :i + 1, :], out=vi)
-            if second is None:
-                sigma(vi, out=w[..., i:i + 1, :])
-            else:
-                sigma(vi, second, out=w[..., i:i + 1, :])
+    lead = np.broadcast_shapes(D11.shape[:-2], v_in.shape[:-2])
+    plan = _plan_for(D11, lead, plan)
+    work = plan.work(v_in.shape[-1])
+    np.copyto(work.w, v_in)
+    plan.forward(work, activation)
+    w, v = work.w.copy(), work.v.copy()
     return w, ren.EquilibriumCache(D11, v, w, activation)
 
 
 def equilibrium_input_vjp(w_bar: np.ndarray, cache: ren.EquilibriumCache,
                           plan: Substitution | None = None) -> np.ndarray:
-    """v_in_bar of the equilibrium layer (implicit function theorem), the in-place loop.
+    """v_in_bar of the equilibrium layer (implicit function theorem), blocked in place.
 
     With J = diag(sigma'(v)), dw = (I - J D11)^-1 J (dD11 w + dv_in). So
-    ``g = (I - J D11)^-T w_bar`` (unit upper-triangular back-substitution),
-    ``v_bar = J g``, ``v_in_bar = v_bar``, ``D11_bar = tril_{-1}(sum_batch v_bar w^T)``.
-    As one reverse loop: v_bar_i = sigma'(v_i) (w_bar_i + sum_{k>i} D11[k, i] v_bar_k).
+    ``g = (I - J D11)^-T w_bar`` (unit upper-triangular back substitution) and
+    ``v_in_bar = v_bar = J g``; as one reverse loop,
+    v_bar_i = sigma'(v_i) (w_bar_i + sum_{k>i} D11[k, i] v_bar_k).
 
-    Same storage trick as the forward pass: ``g`` starts as a copy of w_bar; at neuron i,
-    rows ``g[i+1:]`` already hold v_bar_{i+1..} and ``g[i]`` still holds w_bar_i, so with
-    Dt = D11^T + I, ``w_bar_i + sum_{k>i} D11[k, i] v_bar_k = Dt[i, i:] @ g[i:]``.
+    Blocks from the last: the block's rows of ``g`` (which hold w_bar) first get
+    ``D11[b1:, b0:b1]^T @ v_bar[b1:]`` added (one product), then each neuron i, last
+    first, is ``v_bar_i = J_i (Dt[i, i:b1] @ g[i:b1])`` (Dt = D11^T + I: row i of ``g``
+    still holds its w_bar), in place.
 
     Returns
     -------
-    v_in_bar : (..., nv, batch) (= v_bar)
+    v_in_bar : (..., nv, batch) (= v_bar), a new array
     """
     D11, v, w = cache.D11, cache.v, cache.w
-    nv = v.shape[-2]
-    J = ren.sigma_prime(cache.activation, v, w)                           # (nv, batch)
-    Dt_rows = plan.Dt_rows if plan is not None and plan.Dt_rows is not None \
-        else _transposed_rows(D11)
-    if w_bar.shape == v.shape and w_bar.dtype == np.float64:
-        g = w_bar.copy()
-    else:
-        g = np.array(np.broadcast_to(w_bar, v.shape), dtype=np.float64, copy=True)
-    acc = np.empty(v.shape[:-2] + (1, v.shape[-1]))
-    if v.ndim == 2 and D11.ndim == 2:
-        g_rows, J_rows, acc1 = list(g), list(J), acc[0]
-        for i in range(nv - 1, -1, -1):
-            np.dot(Dt_rows[i], g[i:], out=acc1)
-            np.multiply(acc1, J_rows[i], out=g_rows[i])
-    else:
-        for i in range(nv - 1, -1, -1):
-            np.matmul(Dt_rows[i], g[..., i:, :], out=acc)
-            np.multiply(acc, J[..., i:i + 1, :], out=g[..., i:i + 1, :])
-    return g
+    plan = _plan_for(D11, v.shape[:-2], plan)
+    work = plan.work(v.shape[-1])
+    np.copyto(work.g, w_bar)
+    sigma_prime(cache.activation, w, work.J)
+    plan.backward(work)
+    return work.g.copy()
 
 
 def layer(D11: np.ndarray) -> ren.EquilibriumLayer:
-    """Both row loops for this D11, with its :class:`Substitution` built once."""
+    """Both loops for this D11, with its :class:`Substitution` made once."""
     plan = substitution(D11)
     return ren.EquilibriumLayer(partial(_solve, plan=plan), partial(_input_vjp, plan=plan))
 
@@ -207,7 +260,7 @@ def _input_vjp(w_bar, cache, plan):
 
 
 class FastREN(NamedTuple):
-    """An explicit REN with its row-loop equilibrium layer (built once per window)."""
+    """An explicit REN with its blocked equilibrium layer (made once per window)."""
 
     e: ren.ExplicitREN
     layer: ren.EquilibriumLayer
