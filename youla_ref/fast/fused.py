@@ -33,8 +33,7 @@ import numpy as np
 
 from .. import blocks, loop, models, ren
 from ..arrays import fold_time
-from ..bptt import bptt
-from .equilibrium import FastREN, prepare
+from .equilibrium import FastREN, Substitution, sigma_prime
 
 __all__ = ["supports", "compose", "Composite", "loss_and_grad", "simulate"]
 
@@ -169,64 +168,102 @@ def _unpack(z: np.ndarray, parts: dict, state_type):
     return state_type(**{k: np.array(z[..., s, :]) for k, s in parts.items()})
 
 
-def _forward(task, policy, prepared: FastREN, state0, W, V):
-    """The fused forward pass: Z (T+1, *lead, nz, B), neurons, caches, X, U, G."""
-    e = prepared.e
+def _apply(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """M @ X for a whole window, X (T, *lead, n, B) and M (*lead, m, n) or (m, n): one
+    product per model with time and batch folded into the columns (fold_time), instead
+    of T x S tiny stacked products. Returns (T, *lead, m, B), a strided view. Used on
+    contiguous windows only: on a strided view (a part of the step buffers) the copy
+    that folding needs costs more than it saves."""
+    horizon, batch = X.shape[0], X.shape[-1]
+    Y = M @ fold_time(X)                                               # (*lead, m, T B)
+    return np.moveaxis(Y.reshape(Y.shape[:-1] + (horizon, batch)), -2, 0)
+
+
+def _forward(task, policy, e: ren.ExplicitREN, state0, W, V):
+    """The fused forward pass: (comp, Z (T+1, *lead, nz, B), Wn (T, *lead, nv, B), U, G,
+    nu_all, plan).
+
+    Per step: the neuron input ``v_in_t = Cv z_t + Nv_t`` straight into the neuron loop's
+    work array, the loop, then ``z_{t+1} = [Ez Gz] [z_t; w_t] + Nz_t`` as one product
+    (Nv, Nz: the window's noise terms, formed beforehand) in a buffer ``ZW[t] = [z_t;
+    w_t]``."""
     comp = compose(task, policy, e)
     nu_all = np.concatenate([W, V], axis=-2)                           # (T, *lead, nn, B)
-    Nv_in = comp.Dv @ nu_all + comp.bv                                 # whole window at once
-    Nz = comp.Fz @ nu_all + comp.cz
-    horizon = W.shape[0]
-    Z = np.empty((horizon + 1,) + state0.x.shape[:-2] + (comp.Ez.shape[-1], state0.x.shape[-1]))
-    Z[0] = loop.stack_state(state0)
-    eqs = []
+    Nv_in = _apply(comp.Dv, nu_all) + comp.bv                          # whole window at once
+    Nz = _apply(comp.Fz, nu_all) + comp.cz
+    horizon, lead, batch = W.shape[0], state0.x.shape[:-2], state0.x.shape[-1]
+    nz, nv = comp.Ez.shape[-1], e.D11.shape[-1]
+    EG = np.concatenate([comp.Ez, comp.Gz], axis=-1)                   # z+ = EG [z; w] + Nz
+    ZW = np.empty((horizon + 1,) + lead + (nz + nv, batch))            # [z_t; w_t]
+    ZW[0, ..., :nz, :] = loop.stack_state(state0)
+    ZW[horizon, ..., nz:, :] = 0.0                                     # w_T: never computed
+    plan = Substitution(e.D11)
+    work = plan.work(batch)
     for t in range(horizon):
-        w, c = prepared.layer.solve(e.D11, comp.Cv @ Z[t] + Nv_in[t], e.activation)
-        Z[t + 1] = comp.Ez @ Z[t] + comp.Gz @ w + Nz[t]
-        eqs.append(c)
-    Wn = np.stack([c.w for c in eqs]) if eqs else np.zeros((0,))
-    U = comp.Eu @ Z[:-1] + comp.Gu @ Wn + comp.Fu @ nu_all + comp.cu              # (T, *lead, nu, B)
-    X = Z[:, ..., comp.parts["x"], :]
+        zw = ZW[t]
+        np.matmul(comp.Cv, zw[..., :nz, :], out=work.w)
+        np.add(work.w, Nv_in[t], out=work.w)                           # v_in_t
+        plan.forward(work, e.activation)                               # w_t, in place
+        np.copyto(zw[..., nz:, :], work.w)
+        nxt = ZW[t + 1, ..., :nz, :]
+        np.matmul(EG, zw, out=nxt)
+        np.add(nxt, Nz[t], out=nxt)
+    Z, Wn = ZW[:, ..., :nz, :], ZW[:horizon, ..., nz:, :]
+    U = comp.Eu @ Z[:-1] + comp.Gu @ Wn + _apply(comp.Fu, nu_all) + comp.cu
+    X = Z[:, ..., comp.parts["x"], :]                                   # U: (T, *lead, nu, B)
     Qc, Rc = task.cost.Qc, task.cost.Rc
-    G = np.sum(X[:-1] * (Qc @ X[:-1]), axis=-2) + np.sum(U * (Rc @ U), axis=-2)
-    return comp, Z, Wn, eqs, U, G, nu_all
+    G = np.sum(X[:-1] * (Qc @ X[:-1]), axis=-2) + np.sum(U * _apply(Rc, U), axis=-2)
+    return comp, Z, Wn, U, G, nu_all, plan
 
 
 def loss_and_grad(task, policy, theta: ren.DirectREN, state0, W, V, loss_divisor=None):
-    """Same contract as :func:`loop.loss_and_grad`, through the fused loop."""
+    """Same contract as :func:`loop.loss_and_grad`, through the fused loop.
+
+    The adjoint is the transposed recursion: per step ``w_bar_t = Gz' lambda_{t+1} +
+    Wd_t`` straight into the back substitution's work array, the back substitution, then
+    ``lambda_t = [Ez' Cv'] [lambda_{t+1}; v_in_bar_t] + d_t`` as one product (d_t, Wd_t:
+    the cost's direct terms) in a buffer ``LV[t+1] = [lambda_{t+1}; v_in_bar_t]``. (Merging
+    the two products into one, with Gz' [Ez' Cv'] precomputed, saves a call per step but
+    adds flops; on the 10-seed Doyle ensemble it was slower.)"""
     loop.check_noise(task, state0, W, V)
-    m, prep_cache = prepare(theta)
-    e = m.e
-    comp, Z, Wn, eqs, U, G, nu_all = _forward(task, policy, m, state0, W, V)
+    e, prep_cache = ren.direct_to_explicit(theta)
+    comp, Z, Wn, U, G, nu_all, plan = _forward(task, policy, e, state0, W, V)
     horizon, batch = G.shape[0], G.shape[-1]
+    lead, nz, nv = Z.shape[1:-2], Z.shape[-2], Wn.shape[-2]
     divisor = horizon if loss_divisor is None else loss_divisor
     loss = G.sum(axis=0).mean(axis=-1) / divisor
     gbar = 1.0 / (divisor * batch)
     Qc, Rc = task.cost.Qc, task.cost.Rc
     xs = comp.parts["x"]
     # cost cotangents for the whole window: g = x'Qx + u'Ru
-    U_bar = gbar * ((Rc + Rc.T) @ U)                                   # (T, *lead, nu, B)
+    U_bar = gbar * _apply(Rc + Rc.T, U)                                # (T, *lead, nu, B)
     X_bar = gbar * ((Qc + Qc.T) @ Z[:-1, ..., xs, :])
-    Zd_bar = blocks.T(comp.Eu) @ U_bar                                    # direct z terms
+    Zd_bar = np.ascontiguousarray(_apply(blocks.T(comp.Eu), U_bar))     # direct z terms
     Zd_bar[..., xs, :] += X_bar
-    Wd_bar = blocks.T(comp.Gu) @ U_bar                                    # direct neuron terms
+    Wd_bar = _apply(blocks.T(comp.Gu), U_bar)                            # direct neuron terms
     EzT, GzT, CvT = blocks.T(comp.Ez), blocks.T(comp.Gz), blocks.T(comp.Cv)
-    Lam = np.empty_like(Z)                                             # lambda_0 .. lambda_T
-
-    def step_vjp(lam_next, t, eq):
-        """The transposed recursion of one step; its 'aux' is the neurons' v_in_bar."""
-        Lam[t + 1] = lam_next
-        v_in_bar = m.layer.input_vjp(GzT @ lam_next + Wd_bar[t], eq)
-        return v_in_bar, EzT @ lam_next + CvT @ v_in_bar + Zd_bar[t], None
-
-    V_in_bar, Lam[0], _ = bptt(step_vjp, eqs, list(range(horizon)), np.zeros_like(Z[0]),
-                               fold=lambda caches, auxes: np.stack(auxes))  # detached at the end
+    EC = np.concatenate([EzT, CvT], axis=-1)                # lambda_t = EC [lambda_{t+1}; v_bar_t] + d_t
+    LV = np.empty((horizon + 1,) + lead + (nz + nv, batch))            # [lambda_t; v_in_bar_{t-1}]
+    LV[horizon, ..., :nz, :] = 0.0                                     # lambda_T = 0: detached
+    LV[0, ..., nz:, :] = 0.0                                           # v_bar_{-1}: never formed
+    work = plan.work(batch)
+    for t in reversed(range(horizon)):
+        lv = LV[t + 1]
+        np.matmul(GzT, lv[..., :nz, :], out=work.g)
+        np.add(work.g, Wd_bar[t], out=work.g)                          # w_bar_t
+        sigma_prime(e.activation, Wn[t], work.J)
+        plan.backward(work)                                            # v_in_bar_t, in place
+        np.copyto(lv[..., nz:, :], work.g)
+        prev = LV[t, ..., :nz, :]
+        np.matmul(EC, lv, out=prev)
+        np.add(prev, Zd_bar[t], out=prev)
+    Lam_next, V_in_bar = LV[1:, ..., :nz, :], LV[1:, ..., nz:, :]
     # REN-level signals and cotangents, then one product per REN parameter
     qs = comp.parts["q"]
-    R_in = comp.Er @ Z[:-1] + comp.Fr @ nu_all                               # REN input r_t
-    u_total_bar = U_bar + _u_bar_from_next(task, policy, comp, Lam[1:])
-    Out_bar = blocks.T(comp.out_u) @ u_total_bar + blocks.T(comp.out_z) @ Lam[1:]
-    e_bar = ren.outer_products(fold_time(Lam[1:, ..., qs, :]), fold_time(Out_bar),
+    R_in = comp.Er @ Z[:-1] + _apply(comp.Fr, nu_all)                        # REN input r_t
+    u_total_bar = U_bar + _u_bar_from_next(task, policy, comp, Lam_next)
+    Out_bar = _apply(blocks.T(comp.out_u), u_total_bar) + blocks.T(comp.out_z) @ Lam_next
+    e_bar = ren.outer_products(fold_time(Lam_next[..., qs, :]), fold_time(Out_bar),
                                fold_time(V_in_bar), fold_time(Z[:-1, ..., qs, :]),
                                fold_time(R_in), fold_time(Wn), e.activation)
     theta_bar = ren.direct_to_explicit_vjp(e_bar, prep_cache)
@@ -244,8 +281,8 @@ def _u_bar_from_next(task, policy, comp: Composite, Lam_next: np.ndarray) -> np.
 def simulate(task, policy, theta: ren.DirectREN, state0, W, V):
     """Forward-only fused rollout: (X, Xhat, U, Y, G, state_T) as a loop.Trajectory."""
     loop.check_noise(task, state0, W, V)
-    m = theta if isinstance(theta, FastREN) else prepare(theta)[0]
-    comp, Z, Wn, eqs, U, G, nu_all = _forward(task, policy, m, state0, W, V)
+    e = theta.e if isinstance(theta, FastREN) else ren.direct_to_explicit(theta)[0]
+    comp, Z, Wn, U, G, nu_all, _ = _forward(task, policy, e, state0, W, V)
     Y = task.plant.C @ Z[:-1, ..., comp.parts["x"], :] + V
     return loop.Trajectory(Z[:, ..., comp.parts["x"], :], Z[:, ..., comp.parts["xhat"], :], U, Y, G,
                       _unpack(Z[-1], comp.parts, loop.LoopState))
