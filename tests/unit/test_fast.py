@@ -263,18 +263,25 @@ def _window_loss_and_grad(task, policy, theta, state0, W, V, **kw):
 def test_ren_window_equals_the_reference(system, kind, ensemble):
     """A REN stepping through window buffers, in the nonlinear, the cart-pole (per-sample
     plants, with the filter W2) and Doyle's loop, equals the reference window (loss, every
-    gradient array, final state) to 1e-12; fast.loss_and_grad takes it where the loop is not
-    fused, and so does the last-window loss divisor."""
+    gradient array, final state) to 1e-12, and so do the paths fast.loss_and_grad takes
+    (the fused loop, the linear loop around a LoopWindow), with the last-window loss divisor
+    too."""
     case = _ren_window_case(system, kind, ensemble)
     ref = cl.loss_and_grad(*case)
     got = _window_loss_and_grad(*case)
     _assert_window_equal(ref, got)
-    if system != "doyle":                                   # Doyle's loop is fused
-        dispatched = fast.loss_and_grad(*case)
-        for (_, a), (_, b) in zip(tree.leaves(dispatched[1]), tree.leaves(got[1])):
-            np.testing.assert_array_equal(a, b)
+    # fast.loss_and_grad: the fused loop for Doyle, the linear loop around a LoopWindow
+    # (fast.recurrent) for the cart-pole's per-sample plants, this window otherwise
+    taken = {"nonlinear": lambda: got, "cartpole": lambda: recurrent.loss_and_grad(*case),
+             "doyle": lambda: fused.loss_and_grad(*case)}[system]()
+    _assert_window_equal(ref, taken)
+    dispatched = fast.loss_and_grad(*case)
+    for (_, a), (_, b) in zip(tree.leaves(dispatched[1]), tree.leaves(taken[1])):
+        np.testing.assert_array_equal(a, b)
     _assert_window_equal(cl.loss_and_grad(*case, loss_divisor=300),
                          _window_loss_and_grad(*case, loss_divisor=300))
+    _assert_window_equal(cl.loss_and_grad(*case, loss_divisor=300),
+                         fast.loss_and_grad(*case, loss_divisor=300))
 
 
 @pytest.mark.parametrize("activation", ["relu", "identity"])
@@ -283,17 +290,22 @@ def test_ren_window_other_activations_and_horizons(activation):
         case = _ren_window_case("nonlinear", "contracting", 2, activation=activation,
                                 horizon=horizon, batch=3)
         _assert_window_equal(cl.loss_and_grad(*case), _window_loss_and_grad(*case))
+        for ensemble in (None, 2):                          # the LoopWindow of fast.recurrent
+            case = _ren_window_case("cartpole", "lipschitz", ensemble, activation=activation,
+                                    horizon=horizon, batch=3)
+            _assert_window_equal(cl.loss_and_grad(*case), recurrent.loss_and_grad(*case))
 
 
 def test_ren_window_gradient_central_differences():
     """The window's gradient itself against central differences of its loss."""
-    task, policy, theta, s0, W, V = _ren_window_case("nonlinear", "lipschitz", None,
-                                                     horizon=6, batch=3)
-    _, grad, _ = fast.loss_and_grad(task, policy, theta, s0, W, V)
-    err, _, _ = gradcheck.directional_error(
-        lambda th: float(fast.loss_and_grad(task, policy, th, s0, W, V)[0]), grad, theta,
-        np.random.default_rng(4))
-    assert err < 1e-6
+    for system in ("nonlinear", "cartpole"):                # RENWindow, LoopWindow
+        task, policy, theta, s0, W, V = _ren_window_case(system, "lipschitz", None,
+                                                         horizon=6, batch=3)
+        _, grad, _ = fast.loss_and_grad(task, policy, theta, s0, W, V)
+        err, _, _ = gradcheck.directional_error(
+            lambda th: float(fast.loss_and_grad(task, policy, th, s0, W, V)[0]), grad, theta,
+            np.random.default_rng(4))
+        assert err < 1e-6, system
 
 
 @pytest.mark.parametrize("system", ["nonlinear", "cartpole"])
@@ -469,8 +481,11 @@ def test_recurrent_gradient_central_differences():
 def test_recurrent_is_refused_where_it_does_not_apply_and_checks_its_inputs():
     task, policy, theta, s0, W, V = _recurrent_case("bb_lstm", None)
     ren_policy, ren_theta = cartpole.architecture("yr", np.random.default_rng(0), nx=3, nv=2)
-    assert not recurrent.supports(task, ren_policy, ren_theta)
+    assert recurrent.supports(task, ren_policy, ren_theta)               # a REN: LoopWindow
     assert not recurrent.supports(nonlinear.task(), policy, theta)       # nonlinear plant
+    assert not recurrent.supports(nonlinear.task(), cl.Policy("youla"),
+                                  nonlinear.policy_model(np.random.default_rng(0)))
+    assert not recurrent.supports(task, policy, models.zero_map(2, 1))   # not LSTM/MLP/REN
     assert not recurrent.supports(task, cl.Policy("blackbox", eta_to_model=True), theta)
     two_axes = tree.tree_map(lambda a: np.broadcast_to(a, (2, 2) + a.shape).copy(), theta)
     assert not recurrent.supports(task, policy, two_axes)

@@ -1,4 +1,4 @@
-"""Training windows of the LSTM and MLP policies: the closed loop in window buffers.
+"""Training windows of the LSTM, MLP and REN policies in a linear loop: window buffers.
 
 The reference window (:func:`youla_ref.loop.loss_and_grad` with an :mod:`youla_ref.lstm`
 or :mod:`youla_ref.mlp` model) runs the generic closed-loop step and keeps one cache of
@@ -16,7 +16,9 @@ those need:
   values; the parameter cotangent ``[A_bar B_bar bx_bar]`` (the bias from the
   constant row 1) is accumulated by a BLAS ``dgemm`` with beta = 1 while each step's
   cotangent is still in cache. The MLP keeps its signals and cotangents batch by
-  feature, so that each parameter cotangent is one product over the whole window;
+  feature, so that each parameter cotangent is one product over the whole window. A
+  REN is :class:`youla_ref.fast.window.LoopWindow` (the window of
+  :mod:`youla_ref.fast.window` with its state kept in its buffers);
 * **the loop** (:func:`port`) is the linear closed loop around the model, composed as
   the fused REN loop of :mod:`.fused` composes it, one product per step on the models of
   an ensemble side by side (the loop's matrices are theirs alike), the noise terms of
@@ -43,17 +45,20 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.linalg.blas import dgemm
 
-from .. import blocks, loop, lstm, mlp, models, tree
+from .. import blocks, loop, lstm, mlp, models, ren, tree
+from .window import LoopWindow
 from ..arrays import T
 
 __all__ = ["supports", "Port", "port", "LSTMWindow", "MLPWindow", "loss_and_grad"]
 
 
 def supports(task: Any, policy: Any, theta: Any) -> bool:
-    """True for LSTM or MLP parameters (one model or one ensemble axis) in a loop of a
-    LinearPlant (shared or per sample), a LinearObserver (unless black-box), a
+    """True for LSTM, MLP or REN parameters (one model or one ensemble axis) in a loop of
+    a LinearPlant (shared or per sample), a LinearObserver (unless black-box), a
     QuadraticCost and linear filters, without the known input eta."""
-    return (isinstance(theta, (lstm.LSTM, mlp.MLP)) and len(theta.lead) <= 1
+    lead = (() if theta.config.ensemble is None else (theta.config.ensemble,)) \
+        if isinstance(theta, ren.DirectREN) else getattr(theta, "lead", None)
+    return (isinstance(theta, (lstm.LSTM, mlp.MLP, ren.DirectREN)) and len(lead) <= 1
             and not task.n_eta and not policy.eta_to_model
             and isinstance(task.plant, blocks.LinearPlant)
             and isinstance(task.cost, blocks.QuadraticCost)
@@ -443,7 +448,12 @@ def _per_model(A: np.ndarray, L: int) -> np.ndarray:
 def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
                   W: np.ndarray, V: np.ndarray, loss_divisor: int | None = None):
     """:func:`youla_ref.loop.loss_and_grad` (same contract and results to rounding) for
-    LSTM and MLP parameters, through window buffers (see the module docstring)."""
+    LSTM, MLP and REN parameters, through window buffers (see the module docstring; a
+    REN's window is :class:`youla_ref.fast.window.LoopWindow`)."""
+    is_ren = isinstance(theta, ren.DirectREN)
+    prep_cache = None
+    if is_ren:
+        theta, prep_cache = ren.direct_to_explicit(theta)             # once per window
     n_in, _, n_out = models.sizes(theta)
     pt = port(task, policy, n_out)
     _check(task, policy, theta, pt, state0, W, V)
@@ -456,8 +466,9 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
     else:
         theta1 = theta
     horizon, L, B = W.shape[0], W.shape[1], W.shape[-1]
-    window = (LSTMWindow if isinstance(theta, lstm.LSTM) else MLPWindow)(
-        theta1, state0.q, horizon)
+    kind = LoopWindow if is_ren else LSTMWindow if isinstance(theta, lstm.LSTM) \
+        else MLPWindow
+    model_window = kind(theta1, state0.q, horizon)
     nz, xs = pt.Ez.shape[0], pt.parts["x"]
     # the loop signals, models side by side: Zo[t] = [z_t; out_t] (nz + n_out, L B)
     nu_all = _columns(np.concatenate([W, V], axis=-2))                 # (T, nw + ny, L B)
@@ -471,8 +482,8 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
     for t in range(horizon):
         np.matmul(pt.Er, Zo[t, :nz], out=r)
         np.add(r, Nr[t], out=r)
-        np.copyto(window.input(t), _per_model(r, L))
-        window.step(t, _per_model(Zo[t, nz:], L))
+        np.copyto(model_window.input(t), _per_model(r, L))
+        model_window.step(t, _per_model(Zo[t, nz:], L))
         z_next = Zo[t + 1, :nz]
         np.matmul(EG, Zo[t], out=z_next)
         np.add(z_next, Nz[t], out=z_next)
@@ -500,7 +511,7 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
         lam = LR[:nz]                                                  # 0 at T: detached
         np.matmul(GzT, lam, out=out_bar)
         np.add(out_bar, Out_d_bar[t], out=out_bar)
-        r_bar = window.step_vjp(t, _per_model(out_bar, L))
+        r_bar = model_window.step_vjp(t, _per_model(out_bar, L))
         np.copyto(_per_model(LR[nz:], L), r_bar)
         lam_prev = LR_prev[:nz]
         np.matmul(M, LR, out=lam_prev)
@@ -509,11 +520,13 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
             np.add(lam_prev[xs], x_next, out=lam_prev[xs])
         np.add(lam_prev, Zd_bar[t], out=lam_prev)
         LR, LR_prev = LR_prev, LR
-    theta_bar = window.params_vjp()
-    state_T = loop.LoopState(q=window.state(horizon), **{
+    theta_bar = model_window.params_vjp()
+    state_T = loop.LoopState(q=model_window.state(horizon), **{
         k: np.ascontiguousarray(_per_model(Zo[horizon, s], L)) for k, s in pt.parts.items()})
     if single:
         theta_bar = tree.tree_map(lambda a: np.ascontiguousarray(a[0]), theta_bar)
         loss = loss[0]
         state_T = loop.LoopState(**{k: getattr(state_T, k)[0] for k in fields})
+    if is_ren:
+        theta_bar = ren.direct_to_explicit_vjp(theta_bar, prep_cache)
     return loss, theta_bar, state_T

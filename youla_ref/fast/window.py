@@ -38,7 +38,7 @@ from .. import models, ren
 from ..arrays import T
 from .equilibrium import Substitution, sigma_prime
 
-__all__ = ["RENWindow", "WindowStep", "prepare", "prepare_forward"]
+__all__ = ["RENWindow", "LoopWindow", "WindowStep", "prepare", "prepare_forward"]
 
 _BUFFERS: dict = {}
 
@@ -183,6 +183,63 @@ class RENWindow:
             C2=block(y, x), D21=block(y, w), D22=block(y, u), by=block(y, one),
             C1=block(v, x), D11=np.tril(block(v, w), -1), D12=block(v, u), bv=block(v, one),
             activation=self.e.activation)
+
+
+class LoopWindow(RENWindow):
+    """The window driven by a linear closed loop (the protocol of
+    :mod:`youla_ref.fast.recurrent`, beside its LSTM and MLP windows): the REN's state
+    stays in the buffers. :meth:`input` is the slot of u_t, :meth:`step` writes x_{t+1}
+    into the slot of step t + 1 and y_t into ``out``, :meth:`step_vjp` returns u_bar_t and
+    carries x's cotangent inside, :meth:`state` is a copy of x_t. ``e`` has one ensemble
+    axis (L, a single model as L = 1); q0 (L, nx, B)."""
+
+    def __init__(self, e: ren.ExplicitREN, q0: np.ndarray, horizon: int):
+        super().__init__(e, horizon, q0.shape[-1])
+        nx, nu = self.nx, self.nu
+        self.K_x = np.ascontiguousarray(self.K_xy[..., :nx, :])
+        self.K_y = np.ascontiguousarray(self.K_xy[..., nx:, :])
+        self.K_x_T = np.ascontiguousarray(self.K_xu_T[..., :nx, :])
+        self.K_u_T = np.ascontiguousarray(self.K_xu_T[..., nx:, :])
+        self.x_T = np.empty(q0.shape)
+        self.u_bar = np.empty(q0.shape[:-2] + (nu, q0.shape[-1]))
+        np.copyto(self.Z[..., :nx, 0, :], q0)
+
+    def input(self, t: int) -> np.ndarray:
+        """The slot of u_t (L, nu, B)."""
+        return self.Z[..., self.nx:self.nx + self.nu, t, :]
+
+    def step(self, t: int, out: np.ndarray) -> None:
+        """Step t: the neurons, x_{t+1} into its slot, y_t into ``out`` (L, ny, B)."""
+        nx, k = self.nx, self.nx + self.nu + 1
+        z, work = self.Z[..., t, :], self.work
+        np.matmul(self.K_v, z[..., :k, :], out=work.w)
+        self.plan.forward(work, self.e.activation)
+        np.copyto(z[..., k:, :], work.w)
+        x_next = self.Z[..., :nx, t + 1, :] if t + 1 < self.horizon else self.x_T
+        np.matmul(self.K_x, z, out=x_next)
+        np.matmul(self.K_y, z, out=out)
+
+    def state(self, t: int) -> np.ndarray:
+        """x_t (L, nx, B), a copy."""
+        return np.array(self.Z[..., :self.nx, t, :] if t < self.horizon else self.x_T)
+
+    def step_vjp(self, t: int, out_bar: np.ndarray) -> np.ndarray:
+        """Adjoint of step t given y_bar_t; x_{t+1}'s cotangent is the one the previous call
+        left (0 at t = T-1: the window's end is detached). Returns u_bar_t, a view valid
+        until the next call."""
+        nx, ny, k = self.nx, self.ny, self.nx + self.nu + 1
+        c, work = self.C[..., t, :], self.work
+        if t == self.horizon - 1:
+            c[..., :nx, :] = 0.0
+        np.copyto(c[..., nx:nx + ny, :], out_bar)
+        np.matmul(self.K_w_T, c[..., :nx + ny, :], out=work.g)
+        sigma_prime(self.e.activation, self.Z[..., k:, t, :], work.J)
+        self.plan.backward(work)
+        np.copyto(c[..., nx + ny:, :], work.g)
+        if t > 0:
+            np.matmul(self.K_x_T, c, out=self.C[..., :nx, t - 1, :])   # x_bar_t
+        np.matmul(self.K_u_T, c, out=self.u_bar)
+        return self.u_bar
 
 
 def prepare(theta: Any, horizon: int, batch: int):
