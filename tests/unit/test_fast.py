@@ -45,12 +45,13 @@ def _close(a, b, tol=1e-12):
 # ---------------------------------------------------------------------------------
 
 @settings(max_examples=examples(40), deadline=None)
-@given(nv=st.integers(0, 40), batch=st.integers(1, 6), ensemble=st.sampled_from([None, 3]),
+@given(nv=st.integers(0, 40), batch=st.integers(1, 6), ensemble=st.sampled_from([None, 1, 3]),
        activation=st.sampled_from(ren.ACTIVATIONS), block=st.sampled_from([1, 3, 7, 32]),
        seed=st.integers(0, 2**31 - 1))
 def test_row_loop_equals_reference(nv, batch, ensemble, activation, block, seed):
-    """The blocked loops (blocks of 1, 3, 7 and the default 32 neurons), for one D11 and
-    for an ensemble, equal the reference loops to 1e-12; a plan is reused call after call."""
+    """The blocked loops (blocks of 1, 3, 7 and the default 32 neurons), for one D11, an
+    ensemble of one (its own 1-D views) and of three, equal the reference loops to 1e-12;
+    a plan is reused call after call."""
     rng = np.random.default_rng(seed)
     lead = () if ensemble is None else (ensemble,)
     D11 = np.tril(rng.standard_normal(lead + (nv, nv)) / max(nv, 1) ** 0.5, -1)

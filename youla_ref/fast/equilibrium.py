@@ -136,15 +136,23 @@ class Substitution:
     def _make_work(self, batch: int) -> _Work:
         lead, nv = self.lead, self.nv
         w, v, g, J, acc = (np.empty(lead + (nv, batch)) for _ in range(5))
-        if not lead:                    # rows are 1-D views; ndarray.dot has no dispatch
+        if lead in ((), (1,)):          # rows are 1-D views; ndarray.dot has no dispatch
+            first = (lambda a: a) if not lead else (lambda a: a[0])   # an ensemble of one
+
             def row(a, i):
-                return a[i]
+                return first(a)[i]
+
+            def rows_of(a, start, stop):
+                return first(a)[start:stop]
 
             def D_row(M, i, a, b):
-                return M[i, a:b].dot
+                return first(M)[i, a:b].dot
         else:                           # (*lead, 1, n) rows; the matmul ufunc by the row
             def row(a, i):
                 return a[..., i:i + 1, :]
+
+            def rows_of(a, start, stop):
+                return a[..., start:stop, :]
 
             def D_row(M, i, a, b):
                 return partial(np.matmul, M[..., i:i + 1, a:b])
@@ -152,12 +160,12 @@ class Substitution:
         for b0, b1 in self.bounds:
             tmp.append(np.empty(lead + (b1 - b0, batch)))
             fwd.append((w[..., b0:b1, :], w[..., :b0, :],
-                        [(D_row(self.D, i, b0, i + 1), w[..., b0:i + 1, :], row(v, i), row(w, i))
-                         for i in range(b0, b1)]))
+                        [(D_row(self.D, i, b0, i + 1), rows_of(w, b0, i + 1), row(v, i),
+                          row(w, i)) for i in range(b0, b1)]))
         for b0, b1 in reversed(self.bounds):
             bwd.append((g[..., b0:b1, :], g[..., b1:, :],
-                        [(D_row(self.Dt, i, i, b1), g[..., i:b1, :], row(acc, i), row(J, i), row(g, i))
-                         for i in reversed(range(b0, b1))]))
+                        [(D_row(self.Dt, i, i, b1), rows_of(g, i, b1), row(acc, i), row(J, i),
+                          row(g, i)) for i in reversed(range(b0, b1))]))
         return _Work(w, v, g, J, acc, tmp, fwd, bwd)
 
 
