@@ -30,16 +30,18 @@ it reports the median time of
   no caches) with the test batch, over min(T, test horizon) steps, scaled linearly to
   the test horizon (the cost per step of ``simulate`` does not depend on the horizon).
 
-``fast.loss_and_grad`` and ``fast.simulate`` take the fused LTI loop
-(``youla_ref.fast.fused``) where ``fused.supports`` the loop (Doyle's LTI loop, not the
-cart-pole's 64 per-sample plants nor the nonlinear plant) and otherwise call the
-reference (generic) ``loop.loss_and_grad`` and ``loop.simulate``. Where the fused path
-applies, both paths are timed, since prepare + rollout is the generic forward only: the
-fused window (``fast.loss_and_grad``), judged and projected (training uses it), with
-``fast.simulate`` (the fused forward, without caches) as its forward; and the generic
-window (the reference ``loop.loss_and_grad``) with prepare + rollout. Elsewhere the one
-path timed is the generic one, reached as training reaches it, through
-``fast.loss_and_grad``.
+``fast.loss_and_grad`` takes the fused LTI loop (``youla_ref.fast.fused``) where
+``fused.supports`` the loop (Doyle's LTI loop), the linear loop of ``fast.recurrent``
+around a ``fast.window.LoopWindow`` for the cart-pole's 64 per-sample plants, and the
+generic loop of ``youla_ref.loop`` with the REN as a ``fast.window.RENWindow`` for the
+nonlinear plant (rows "generic"); ``fast.simulate`` the fused forward or the generic
+loop with a forward-only window. Where the fused path applies, the reference
+``loop.loss_and_grad`` (the "generic" row below it) is timed too, with prepare + rollout
+as its forward.
+
+Beside each default window: NumPy calls per step forward and backward, and the floor,
+the REN's unavoidable work alone timed interleaved with the window (``numpy_floor.py``);
+the header gives the fixed cost of one NumPy call and the dgemm rate.
 
 The parameters are those training starts from (zero output); the arithmetic is dense,
 so their values do not change the cost.
@@ -143,7 +145,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))   # bench_ren sits besi
 
 from bench_ren import (blas_report, dgemm_rate, format_machine, machine_report,  # noqa: E402
                        step_flops, step_vjp_flops, time_call)
-from numpy_floor import call_overhead, calls_per_step, ren_floor  # noqa: E402
+from numpy_floor import call_overhead, calls_per_step, interleaved, ren_floor  # noqa: E402
 
 from youla_ref import blocks, fast, models, train  # noqa: E402
 from youla_ref import loop as cl  # noqa: E402
@@ -361,8 +363,12 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
     out = dict(models=models_n, horizon=horizon, flops=flops, path=timed[0],
                paths={path: timings(path) for path in timed}, test=None)
     out["window"] = out["paths"][timed[0]]["window"]
-    out["floor"] = ren_floor(m, horizon, W.shape[-1], max(repeats, 3))
-    out["window_over_floor"] = out["window"] / out["floor"]
+    default_window = lambda: (fast.loss_and_grad(task, policy, theta, state0, W, V))  # noqa: E731
+    rounds = interleaved({"window": default_window,
+                          "floor": ren_floor(m, horizon, W.shape[-1])}, max(repeats, 3))
+    out["floor"] = float(np.median(rounds["floor"]))
+    out["window_over_floor"] = float(np.median(np.array(rounds["window"]) /
+                                               np.array(rounds["floor"])))
     if ensemble is not None and w.test_every:
         steps = min(horizon, w.test_horizon)
         tx0, tW, tV = draw(w, rngs, ensemble, w.test_batch, steps)
@@ -450,7 +456,7 @@ def format_report(res: dict[str, Any]) -> str:
                     f"{s['flops']['window'] / 1e6:>8.1f} {t['gflops_forward']:>8.2f} "
                     f"{t['gflops_window']:>8.2f} {100 * t['fraction_of_dgemm']:>5.1f}% | "
                     f"{t['calls_per_step_forward']:>5.0f} {t['calls_per_step_backward']:>5.0f} | "
-                    + (f"{1e3 * s['floor']:>7.1f} {t['window'] / s['floor']:>9.2f}"
+                    + (f"{1e3 * s['floor']:>7.1f} {s['window_over_floor']:>9.2f}"
                        if path == s["path"] else f"{'':>7} {'':>9}"))
     fused_names = [n for n, r in res["results"].items() if r["single"]["path"] == "fused"]
     if fused_names:
@@ -462,7 +468,8 @@ def format_report(res: dict[str, Any]) -> str:
     out.append("calls/step = NumPy calls per step, forward and backward (benchmarks/"
                "numpy_floor.py: call and operator opcodes in youla_ref's frames); floor = the "
                "REN's unavoidable work alone (neuron loops, one composite product each way "
-               "per step, one parameter product per window), same shapes and process")
+               "per step, one parameter product per window), same shapes and process; "
+               "win/floor = median of the ratios of rounds timing both one after the other")
     single_flops = {n: r["single"]["flops"] for n, r in res["results"].items()}
     shares = ", ".join(f"{n} {100 * f['ren'] / f['window']:.0f}%" for n, f in single_flops.items())
     out.append(f"REN step + step_vjp share of the window flops: {shares}")

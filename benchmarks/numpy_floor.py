@@ -10,14 +10,17 @@ cost of one NumPy call, and the window's floor.
   horizons over their difference, so that the work once per window cancels out.
 * :func:`call_overhead` is the time of one small ufunc call with ``out=`` (32 numbers),
   the fixed cost every NumPy call pays on this machine.
-* :func:`ren_floor` times what no implementation of the window in NumPy can avoid, in
+* :func:`ren_floor` does what no implementation of the window in NumPy can avoid, in
   the same process and with the window's shapes: the two sequential neuron loops (two
   calls per neuron and direction, blocked, views built once: the loops of
   ``youla_ref.fast.equilibrium`` on their own work arrays), the REN's products as one
   composite product each way per step, and the parameter cotangent as one product for
   the window (the arithmetic of ``youla_ref.fast.window``). The closed loop around the
   REN (plant, observer, filters, cost) is not in the floor: the window / floor ratio
-  says what the loop and the library's Python cost on top.
+  says what the loop and the library's Python cost on top. It is timed interleaved
+  with the window (:func:`interleaved`), and the ratio reported is the median of the
+  rounds' own ratios: on a shared machine whose speed drifts by 2x within minutes, a
+  ratio of two separate timings is not a measurement.
 """
 from __future__ import annotations
 
@@ -34,7 +37,7 @@ from youla_ref import ren
 from youla_ref.fast import window as fw
 from youla_ref.fast.equilibrium import sigma_prime
 
-__all__ = ["count_calls", "calls_per_step", "call_overhead", "ren_floor"]
+__all__ = ["count_calls", "calls_per_step", "call_overhead", "ren_floor", "interleaved"]
 
 _LIBRARY = str(Path(youla_ref.__file__).resolve().parent)
 _OPS = {"CALL", "BINARY_OP"}
@@ -108,20 +111,22 @@ def call_overhead(repeats: int = 7, calls: int = 20000) -> float:
     return _median_seconds(many, calls, repeats)
 
 
-def ren_floor(e: ren.ExplicitREN, horizon: int, batch: int, repeats: int = 5) -> float:
-    """Seconds of the REN window's unavoidable NumPy work (module docstring): per step the
-    composite products and the neuron loops, forward and backward, then the parameter
-    product; median of ``repeats``."""
+def ren_floor(e: ren.ExplicitREN, horizon: int, batch: int) -> Callable[[], None]:
+    """A function doing the REN window's unavoidable NumPy work once (module docstring):
+    per step the composite products and the neuron loops, forward and backward, then the
+    parameter product. Time it interleaved with the window (:func:`interleaved`)."""
     rng = np.random.default_rng(0)
-    win = fw.RENWindow(e, horizon, batch)
-    win.Z[...] = rng.standard_normal(win.Z.shape)
-    win.C[...] = rng.standard_normal(win.C.shape)
-    win.Z[..., win.nx + win.nu, :, :] = 1.0
+    win = fw.RENWindow(e, horizon, batch)                 # its matrices and neuron loops
+    Z = rng.standard_normal(win.Z.shape)                  # buffers of its own: the window
+    C = rng.standard_normal(win.C.shape)                  # timed beside it takes the pool's
+    Z[..., win.nx + win.nu, :, :] = 1.0
+    lead, cols = win.lead, horizon * batch
+    Z2, C2 = Z.reshape(lead + (Z.shape[-3], cols)), C.reshape(lead + (C.shape[-3], cols))
     nx, nu, ny = win.nx, win.nu, win.ny
     plan, work, act = win.plan, win.work, e.activation
     matmul = np.matmul
-    zs = [win.Z[..., t, :] for t in range(horizon)]
-    cs = [win.C[..., t, :] for t in range(horizon)]
+    zs = [Z[..., t, :] for t in range(horizon)]
+    cs = [C[..., t, :] for t in range(horizon)]
 
     def one_window():
         for z in zs:
@@ -133,7 +138,19 @@ def ren_floor(e: ren.ExplicitREN, horizon: int, batch: int, repeats: int = 5) ->
             sigma_prime(act, z[..., nx + nu + 1:, :], work.J)
             plan.backward(work)
             matmul(win.K_xu_T, c)
-        win.params_vjp()
+        matmul(C2, np.swapaxes(Z2, -1, -2))                # the parameter product
 
     one_window()
-    return _median_seconds(one_window, 1, repeats)
+    return one_window
+
+
+def interleaved(fns: dict, repeats: int) -> dict:
+    """{name: [seconds of each round]}: the functions timed one after the other, round
+    after round, so that a shared machine's changing speed touches all alike."""
+    out: dict = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[name].append(time.perf_counter() - t0)
+    return out

@@ -20,8 +20,12 @@ number of NumPy calls and the length of the products. Here, for one D11 (a
 * sigma'(v) is one call per step, from w: tanh' = 1 - w^2, relu' = [w > 0]
   (= [v > 0], since relu(v) > 0 exactly when v > 0).
 
-Measured with ``python benchmarks/bench_fast.py`` (its docstring has the table); equal
-to the reference to rounding (``tests/unit/test_fast.py``, 1e-12).
+Against the reference loops, forward + VJP of one step (``python benchmarks/bench_fast.py``,
+2-core Intel Xeon @ 2.00GHz, BLAS 1 thread), these take 0.25x (nonlinear, nv = 128,
+one model) to 0.57x (the 10- and 6-seed ensembles) of the time; against the same row
+loops without blocks and with views sliced per step, a 128-neuron tanh forward loop of
+batch 32 takes 0.52x (one model, 0.95 to 0.49 ms) and 0.74x (10 seeds, 2.06 to 1.52 ms).
+Equal to the reference to rounding (``tests/unit/test_fast.py``, 1e-12).
 
 :func:`layer` bundles both loops for one D11 as a :class:`youla_ref.ren.EquilibriumLayer`,
 which :func:`youla_ref.ren.step` accepts; :class:`FastREN` is an explicit REN that steps
