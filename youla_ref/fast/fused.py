@@ -20,10 +20,11 @@ and the REN's parameter cotangents come from the REN-level signals and cotangent
 as in the generic path. Results equal the generic path to rounding (the fused-loop
 tests in test_fast.py); :func:`youla_ref.fast.loss_and_grad` uses this path whenever
 :func:`supports` says it applies. Measured with ``python benchmarks/bench_rollout.py
---workloads doyle`` (2 x Intel(R) Xeon(R) Processor @ 2.00GHz, shared, BLAS 1 thread,
-medians of 7), a Doyle training window (T = 200, batch 50, forward + BPTT) takes 33.5 ms
-fused against 137.7 ms generic for one model (4.1x faster) and 120.5 ms against 276.8 ms
-for a 10-seed ensemble (2.3x faster).
+--workloads doyle`` (2 x Intel(R) Xeon(R) Processor @ 2.00GHz, BLAS 1 thread, medians of
+7), a Doyle training window (T = 200, batch 50, forward + BPTT) takes 24 ms fused against
+190 ms generic for one model and 114 ms against 378 ms for a 10-seed ensemble; its step
+buffers took it to 0.68x (one model) and 0.82x (10 seeds) of its time before them
+(``python benchmarks/compare_trees.py``).
 """
 from __future__ import annotations
 

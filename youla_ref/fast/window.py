@@ -26,7 +26,12 @@ it for REN parameters. Steps must run in order, t = 0, ..., T-1, then their adjo
 reverse, as a rollout and its BPTT run them; a step past T raises.
 
 Equal to the reference to rounding (``tests/unit/test_fast.py``: loss, every gradient
-array and the final state, 1e-12). Measured speedups are in ``benchmarks/README.md``.
+array and the final state, 1e-12). Measured with ``python benchmarks/compare_trees.py``
+against the generic loop with the row-loop REN before it (2-core Intel Xeon @ 2.00GHz,
+T = 200), with the blocked loops it takes a nonlinear window 0.65x (one seed) and 0.75x
+(10 seeds) of the time, and a cart-pole Youla-gammaREN window, as a :class:`LoopWindow`,
+0.62x (one seed) and 0.67x (6 seeds); 1.2-1.5 times the REN's floor
+(``benchmarks/numpy_floor.py``).
 """
 from __future__ import annotations
 
