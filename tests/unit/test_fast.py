@@ -229,6 +229,18 @@ def test_equilibrium_shares_a_d11_over_an_ensemble_of_inputs():
 # fast.window: a REN's training window in buffers
 # ---------------------------------------------------------------------------------
 
+def _random_window(task, policy, theta, rng, lead, batch, horizon):
+    """(state0, W, V): a random carried loop state (not the zero controller start) and
+    small random noise, for windows of a loop."""
+    nx, _, nw, ny = task.plant.sizes
+    x0 = rng.standard_normal(lead + (nx, batch))
+    state0 = cl.initial_state(task, policy, theta, x0)
+    state0 = tree.tree_map(lambda a: a + 0.1 * rng.standard_normal(a.shape), state0)
+    W = 0.1 * rng.standard_normal((horizon,) + lead + (nw, batch))
+    V = 0.1 * rng.standard_normal((horizon,) + lead + (ny, batch))
+    return state0, W, V
+
+
 def _ren_window_case(system, kind, ensemble, *, activation="tanh", horizon=17, batch=4, seed=0):
     """(task, policy, theta, state0, W, V) of a small REN policy (random parameters, not the
     zero-output start, and a random carried state) in a system's loop."""
@@ -240,17 +252,12 @@ def _ren_window_case(system, kind, ensemble, *, activation="tanh", horizon=17, b
     else:
         task = {"nonlinear": nonlinear.task, "doyle": doyle.task}[system]()
         policy = cl.Policy("youla")
-    nx, nu, nw, ny = task.plant.sizes
+    _, nu, _, ny = task.plant.sizes
     n_in = cl.filter_or_identity(policy.W2, ny).sizes[2]
     kw = {} if ensemble is None else {"ensemble": ensemble}
     theta = make(kind, n_in, 3, 37, nu, seed=seed, perturb=0.3, activation=activation,
                  **kw)                                       # nv = 37: two blocks of neurons
-    x0 = rng.standard_normal(lead + (nx, batch))
-    state0 = cl.initial_state(task, policy, theta, x0)
-    state0 = tree.tree_map(lambda a: a + 0.1 * rng.standard_normal(a.shape), state0)
-    W = 0.1 * rng.standard_normal((horizon,) + lead + (nw, batch))
-    V = 0.1 * rng.standard_normal((horizon,) + lead + (ny, batch))
-    return task, policy, theta, state0, W, V
+    return (task, policy, theta) + _random_window(task, policy, theta, rng, lead, batch, horizon)
 
 
 def _window_loss_and_grad(task, policy, theta, state0, W, V, **kw):
@@ -382,13 +389,7 @@ def _recurrent_case(name, ensemble, *, task=None, policy=None, horizon=23, batch
     policy = policy or default_policy
     task = task or cartpole.task(cartpole.masses(batch))
     lead = () if ensemble is None else (ensemble,)
-    nx, _, nw, ny = task.plant.sizes
-    x0 = rng.standard_normal(lead + (nx, batch))
-    state0 = cl.initial_state(task, policy, theta, x0)
-    state0 = tree.tree_map(lambda a: a + 0.1 * rng.standard_normal(a.shape), state0)
-    W = 0.1 * rng.standard_normal((horizon,) + lead + (nw, batch))
-    V = 0.1 * rng.standard_normal((horizon,) + lead + (ny, batch))
-    return task, policy, theta, state0, W, V
+    return (task, policy, theta) + _random_window(task, policy, theta, rng, lead, batch, horizon)
 
 
 def _assert_window_equal(ref, got):
