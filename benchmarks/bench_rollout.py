@@ -330,9 +330,13 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
         m, _ = prepare(theta)
         cl.rollout(task, policy, m, state0, W, V)
 
+    def window_of(loss_and_grad, T: int):
+        """One training window of the first T steps through ``loss_and_grad``."""
+        return lambda: loss_and_grad(task, policy, theta, state0, W[:T], V[:T])
+
     def timings(path: str) -> dict[str, Any]:
         # The default path is called as training calls it, through fast.loss_and_grad
-        # (its forward: fast.prepare + rollout, or the fused fast.simulate); a secondary
+        # (its forward: fast.window.prepare + rollout, or the fused fast.simulate); a secondary
         # "generic" path is the reference loop.loss_and_grad (forward: models.prepare +
         # rollout).
         default = path == timed[0]
@@ -345,13 +349,11 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
                 return lambda: rollout(prep, W[:T], V[:T])
             return lambda: fast.simulate(task, policy, theta, state0, W[:T], V[:T])
 
-        def window_of(T: int):
-            return lambda: loss_and_grad(task, policy, theta, state0, W[:T], V[:T])
-
-        window = time_call(window_of(horizon), repeats, min_sample, warmup=1)["median"]
+        window = time_call(window_of(loss_and_grad, horizon), repeats, min_sample,
+                           warmup=1)["median"]
         fwd = time_call(forward_of(horizon), repeats, min_sample, warmup=1)["median"]
         calls_fwd = calls_per_step(forward_of)
-        calls_bwd = calls_per_step(window_of) - calls_fwd
+        calls_bwd = calls_per_step(partial(window_of, loss_and_grad)) - calls_fwd
         return dict(window=window, forward=fwd, backward=window - fwd,
                     calls_per_step_forward=calls_fwd, calls_per_step_backward=calls_bwd,
                     backward_over_forward=(window - fwd) / fwd,
@@ -363,8 +365,7 @@ def bench_seeds(w: Workload, ensemble: int | None, horizon: int, repeats: int,
     out = dict(models=models_n, horizon=horizon, flops=flops, path=timed[0],
                paths={path: timings(path) for path in timed}, test=None)
     out["window"] = out["paths"][timed[0]]["window"]
-    default_window = lambda: (fast.loss_and_grad(task, policy, theta, state0, W, V))  # noqa: E731
-    rounds = interleaved({"window": default_window,
+    rounds = interleaved({"window": window_of(fast.loss_and_grad, horizon),
                           "floor": ren_floor(m, horizon, W.shape[-1])}, max(repeats, 3))
     out["floor"] = float(np.median(rounds["floor"]))
     out["window_over_floor"] = float(np.median(np.array(rounds["window"]) /

@@ -46,7 +46,7 @@ import numpy as np
 from scipy.linalg.blas import dgemm
 
 from .. import blocks, loop, lstm, mlp, models, ren, tree
-from .window import LoopWindow
+from .window import LoopWindow, buffers
 from ..arrays import T
 
 __all__ = ["supports", "Port", "port", "LSTMWindow", "MLPWindow", "loss_and_grad"]
@@ -56,9 +56,8 @@ def supports(task: Any, policy: Any, theta: Any) -> bool:
     """True for LSTM, MLP or REN parameters (one model or one ensemble axis) in a loop of
     a LinearPlant (shared or per sample), a LinearObserver (unless black-box), a
     QuadraticCost and linear filters, without the known input eta."""
-    lead = (() if theta.config.ensemble is None else (theta.config.ensemble,)) \
-        if isinstance(theta, ren.DirectREN) else getattr(theta, "lead", None)
-    return (isinstance(theta, (lstm.LSTM, mlp.MLP, ren.DirectREN)) and len(lead) <= 1
+    return ((isinstance(theta, ren.DirectREN)            # one ensemble axis at most
+             or isinstance(theta, (lstm.LSTM, mlp.MLP)) and len(theta.lead) <= 1)
             and not task.n_eta and not policy.eta_to_model
             and isinstance(task.plant, blocks.LinearPlant)
             and isinstance(task.cost, blocks.QuadraticCost)
@@ -146,23 +145,6 @@ def port(task: Any, policy: Any, n_out: int) -> Port:
 # Window buffers
 # ---------------------------------------------------------------------------------
 
-_BUFFERS: dict = {}
-
-
-def _buffers(shapes: dict) -> dict:
-    """Arrays of the given shapes, kept for the next window with the same shapes.
-
-    A window of the black-box LSTM ensemble holds about 0.6 GB; allocated afresh, its
-    pages would be faulted in (and zeroed) again every window. Only the last set is
-    kept. The buffers are scratch: nothing returned to the caller points into them.
-    """
-    key = tuple(shapes.items())
-    if key not in _BUFFERS:
-        _BUFFERS.clear()
-        _BUFFERS[key] = {name: np.empty(shape) for name, shape in shapes.items()}
-    return _BUFFERS[key]
-
-
 def _accumulate(acc: list, cotangent: np.ndarray, signal: np.ndarray) -> None:
     """acc[l] += cotangent[l] @ signal[l]^T for every model l (acc[l] Fortran-ordered),
     one BLAS call each, without temporaries."""
@@ -201,7 +183,7 @@ class LSTMWindow:
         self.W_gates = W.copy()
         self.W_gates[:, :3 * n] *= 0.5                                  # exact: sigmoid via tanh
         self.C, self.by, self.C_T = p.C, p.by, np.ascontiguousarray(T(p.C))
-        buf = _buffers(dict(X=(horizon + 1, L, k, B), gates=(horizon, L, 4 * n, B),
+        buf = buffers(dict(X=(horizon + 1, L, k, B), gates=(horizon, L, 4 * n, B),
                             c=(horizon + 1, L, n, B), tc=(horizon, L, n, B),
                             tmp=(L, n, B), sig=(L, 3 * n, B), z_bar=(L, 4 * n, B),
                             h_bar=(L, n, B), c_bar=(L, n, B), hr_bar=(L, n + nu, B)))
@@ -319,7 +301,7 @@ class MLPWindow:
         self.W1_in = T(np.concatenate([p.W1, p.b1], axis=-1))           # a1^T = [z; 1]^T W1_in
         self.W2_in = T(np.concatenate([p.W2, p.b2], axis=-1))
         self.W3_out = np.concatenate([p.W3, p.b3], axis=-1)             # out = W3_out [h2; 1]
-        buf = _buffers(dict(Z=(L, horizon, B, nz + 1), H1=(L, horizon, B, n1 + 1),
+        buf = buffers(dict(Z=(L, horizon, B, nz + 1), H1=(L, horizon, B, n1 + 1),
                             H2=(L, horizon, B, n2 + 1), A1=(L, horizon, B, n1 + 1),
                             A2=(L, horizon, B, n2 + 1), A3=(L, horizon, B, ny),
                             z_bar=(L, B, nz), q_bar=(L, B, nz - nu)))

@@ -43,16 +43,20 @@ from .. import models, ren
 from ..arrays import T
 from .equilibrium import Substitution, sigma_prime
 
-__all__ = ["RENWindow", "LoopWindow", "WindowStep", "prepare", "prepare_forward"]
+__all__ = ["RENWindow", "LoopWindow", "WindowStep", "prepare", "prepare_forward", "buffers"]
 
 _BUFFERS: dict = {}
 
 
-def _buffers(shapes: dict, owner: Any) -> dict:
-    """Arrays of the given shapes, kept for the next window with the same shapes (only
-    the last set), which takes them over: ``owner`` is recorded in the set, and a window
-    whose buffers a newer one took refuses to go on (:meth:`RENWindow._check_owner`).
-    Nothing returned to a caller points into them."""
+def buffers(shapes: dict, owner: Any = None) -> dict:
+    """Scratch arrays of the given shapes, kept for the next window with the same shapes.
+
+    A window of the black-box LSTM ensemble holds about 0.6 GB; allocated afresh, its
+    pages would be faulted in (and zeroed) again every window. Only the last set is
+    kept, and the next window of its shapes takes it over: ``owner`` is recorded in the
+    set (a :class:`RENWindow` whose buffers a newer one took refuses to go on). Nothing
+    returned to a caller points into them. The windows of :mod:`.recurrent` use them too.
+    """
     key = tuple(shapes.items())
     if key not in _BUFFERS:
         _BUFFERS.clear()
@@ -100,7 +104,7 @@ class RENWindow:
         self.nz, self.record = k + nv, record
         if record:
             self.work = self.plan.work(batch)
-            self._pool = _buffers(dict(Z=lead + (self.nz, horizon, batch),
+            self._pool = buffers(dict(Z=lead + (self.nz, horizon, batch),
                                        C=lead + (n_xy + nv, horizon, batch)), self)
             self.Z, self.C = self._pool["Z"], self._pool["C"]
             self.Z[..., nx + nu, :, :] = 1.0
@@ -251,19 +255,18 @@ def prepare(theta: Any, horizon: int, batch: int):
     """:func:`youla_ref.models.prepare` for one training window: a REN's model as a
     :class:`RENWindow` of ``horizon`` steps and ``batch`` columns (other models as they
     are)."""
-    m, cache = models.prepare(theta)
-    if isinstance(m, ren.ExplicitREN):
-        return RENWindow(m, horizon, batch), cache
-    return m, cache
+    return _prepare(theta, lambda e: RENWindow(e, horizon, batch))
 
 
 def prepare_forward(theta: Any):
     """:func:`youla_ref.models.prepare` for forward-only rollouts (tests, simulations): a
     REN's model as a :class:`RENWindow` with ``record=False`` (other models as they are)."""
+    return _prepare(theta, lambda e: RENWindow(e, None, None, record=False))
+
+
+def _prepare(theta: Any, wrap):
     m, cache = models.prepare(theta)
-    if isinstance(m, ren.ExplicitREN):
-        return RENWindow(m, None, None, record=False), cache
-    return m, cache
+    return (wrap(m) if isinstance(m, ren.ExplicitREN) else m), cache
 
 
 @models.sizes.register
