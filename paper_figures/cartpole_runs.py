@@ -39,11 +39,12 @@ from typing import Any, Callable
 import numpy as np
 
 from youla_ref import loop as cl
-from youla_ref import fast, models, train
+from youla_ref import fast, models, train, tree
 from youla_ref.runs import train_resumable
 from youla_ref.systems import cartpole as cp
 
-from .common import SCALES, HelpFormatter, cache_dir, cache_help, check_scale, running_average
+from .common import (SCALES, HelpFormatter, cache_dir, cache_help, check_scale, load_results,
+                     running_average, save_results)
 
 MAIN_ARCHITECTURES = ("yr", "lr", "nf", "fr", "fl")    # creation and training order
 BLACK_BOX = ("bb_mlp", "bb_lstm")
@@ -412,30 +413,92 @@ def code_version() -> str:
         return f"youla-ref {youla_ref.__version__}"
 
 
+ROLLED_OUT = MAIN_ARCHITECTURES   # the runs whose seed-2 model Figs 10b/c, 11 and 12b roll out
+
+
 def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
-                      dest: Path | str = REFERENCE_RUNS, trained_with: str | None = None) -> Path:
-    """A small JSON summary of one saved run (to commit): settings, code version, the
-    test-cost curve of every seed, the training-loss curve, the final test costs and the
-    skipped updates. ``<dest>/<scale>_<key>.json``; the run file itself stays in the cache.
-    ``trained_with`` names the code version that trained the run (default: this checkout's,
-    :func:`code_version`)."""
+                      dest: Path | str | None = None, trained_with: str | None = None) -> Path:
+    """A small summary of one saved run, to commit: ``<dest>/<scale>_<key>.npz`` (default
+    :data:`REFERENCE_RUNS`, ``paper_figures/reference/runs/``).
+
+    Arrays: ``test_epochs``; ``test_cost`` (n_tests, seeds) and ``train_loss`` (epochs,
+    seeds), the curves, in single precision where their values fit (black-box runs reach
+    1e128: :func:`single_if_it_fits`); ``final_test_cost`` (seeds,), the last test,
+    in double precision; ``skipped`` (n, 2), the (epoch, seed) updates skipped as
+    non-finite. For a run the figures roll out (:data:`ROLLED_OUT`) also the seed-2
+    model (:func:`seed_record`). ``config``: the run's settings, its key, scale, seeds,
+    epochs done, the scale's settings and the code version that trained it (``trained_with``, default this
+    checkout's, :func:`code_version`). The run file itself stays in the cache.
+    (About 46 kB for a 1600-epoch run, 380 kB more with a model.)"""
     path = run_path(scale, key, cache)
     if not path.exists():
         raise FileNotFoundError(f"no saved run {path}: train it first "
                                 f"(python -m paper_figures.cartpole_runs --scale {scale} {key})")
     with np.load(path, allow_pickle=False) as z:
-        out = dict(key=key, scale=scale, seeds=list(settings(scale)["seeds"]),
-                   epochs_done=int(z["epoch"]), config=json.loads(str(z["config"])),
-                   code_version=trained_with or code_version(),
-                   test_epochs=z["test_epochs"].tolist(), test_cost=z["test_cost"].tolist(),
-                   train_loss=z["train_loss"].tolist(),
-                   final_test_cost=z["test_cost"][-1].tolist(),
-                   skipped=z["skipped"].tolist())
-    dest = Path(dest)
-    dest.mkdir(parents=True, exist_ok=True)
-    target = dest / f"{scale}_{key}.json"
-    target.write_text(json.dumps(out, allow_nan=True) + "\n")
-    return target
+        done = int(z["epoch"])
+        out = {"test_epochs": z["test_epochs"].astype(np.int32),
+               "test_cost": single_if_it_fits(z["test_cost"]),
+               "train_loss": single_if_it_fits(z["train_loss"]),
+               "final_test_cost": z["test_cost"][-1],
+               "skipped": z["skipped"].astype(np.int32).reshape(-1, 2),
+               "config": dict(key=key, scale=scale, seeds=list(settings(scale)["seeds"]),
+                              epochs_done=done, train=json.loads(str(z["config"])),
+                              settings=settings(scale),
+                              code_version=trained_with or code_version())}
+    if parse_key(key)[0] in ROLLED_OUT and done == settings(scale)["epochs"]:
+        policy, state = trained(scale, key, cache, progress=None)
+        out.update(seed_record(scale, policy, state))
+    return save_results(Path(REFERENCE_RUNS if dest is None else dest) / f"{scale}_{key}.npz",
+                        out, compressed=True)
+
+
+def single_if_it_fits(a: np.ndarray) -> np.ndarray:
+    """``a`` in single precision when every finite value lies within its range, else as is."""
+    a = np.asarray(a)
+    finite = np.abs(a[np.isfinite(a)])
+    fits = finite.size == 0 or finite.max() < np.finfo(np.float32).max
+    return a.astype(np.float32) if fits else a
+
+
+def read_run_summary(scale: str, key: str, source: Path | str | None = None) -> dict:
+    """A committed run summary (:func:`write_run_summary`; ``source`` default
+    :data:`REFERENCE_RUNS`) as a dict of arrays and ``config``."""
+    return load_results(Path(REFERENCE_RUNS if source is None else source) / f"{scale}_{key}.npz",
+                        remedy=f"train the run (python -m paper_figures.cartpole_runs "
+                               f"--scale {scale} {key})")
+
+
+def seed_record(scale: str, policy: cl.Policy, state: train.TrainState) -> dict:
+    """The seed-2 model of a finished run, as the summary keeps it.
+
+    ``theta_seed2``: its direct parameters (:func:`youla_ref.tree.flatten` order) rounded
+    to single precision, half the size. A rounded direct parameter is still a direct
+    parameter, so the rounded model keeps the certificate of its class (contracting,
+    γ-Lipschitz). ``seed2_test_cost``: the time-averaged test cost of the rounded model,
+    which :func:`reproduce_seed` recomputes; ``seed2_test_cost_trained``: that of the
+    trained model (the two differ at single-precision rounding)."""
+    model = best_model(scale, state)
+    flat = tree.flatten(model).astype(np.float32)
+    rounded = tree.unflatten(model, flat)
+    data, plant = test_set(scale), task(scale)
+    cost = lambda m: train.test_cost(plant, policy, m, data, None, prepare=fast.prepare_forward)
+    return {"theta_seed2": flat, "seed2_test_cost": cost(rounded),
+            "seed2_test_cost_trained": cost(model)}
+
+
+def reproduce_seed(summary: dict) -> list[tuple]:
+    """``[(label, recomputed, stored)]``: the test cost of the stored seed-2 model of a
+    run summary, recomputed from its parameters on the test set of its settings."""
+    cfg = summary["config"]
+    arch = parse_key(cfg["key"])[0]
+    policy, like = cp.architecture(arch, np.random.default_rng(0))      # the tree's shape
+    theta = tree.unflatten(like, summary["theta_seed2"])
+    s = cfg["settings"]
+    data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"])
+    J = train.test_cost(cp.task(cp.masses(s["batch"])), policy, theta,
+                        train.TestSet(data.x0, data.W, data.V), None, prepare=fast.prepare_forward)
+    return [(f"{cfg['key']} seed {BEST_SEED}, test cost", np.atleast_1d(J),
+             np.atleast_1d(summary["seed2_test_cost"]))]
 
 
 def print_summary(rows: list[dict], print_line=print) -> None:
@@ -524,7 +587,7 @@ def command_line() -> argparse.ArgumentParser:
     parser.add_argument("--cache", type=Path, default=None,
                         help="folder for the resumable run files " + cache_help())
     parser.add_argument("--write-summaries", action="store_true",
-                        help="write paper_figures/reference/runs/<scale>_<key>.json for every "
+                        help="write paper_figures/reference/runs/<scale>_<key>.npz for every "
                              "saved run among the keys (none given: all); train nothing")
     parser.add_argument("--summary", action="store_true",
                         help="print the saved runs' test costs and spikes; train nothing")

@@ -41,7 +41,8 @@ PAPER_TIME = ("Warning: --scale paper trains as in the paper, on a 2-core machin
 
 __all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "REFERENCE_RESULTS", "PAPER_TIME", "cache_dir", "MissingResults",
            "HelpFormatter", "check_scale", "save_results", "load_results", "figure_runner", "figure_main",
-           "add_common_options", "cache_help", "drawn_figure", "band", "moving_average", "running_average"]
+           "add_common_options", "cache_help", "drawn_figure", "band", "moving_average", "running_average",
+           "thinned", "kept_steps"]
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -94,6 +95,30 @@ def load_results(path: Path, remedy: str = "run without --plot-only first") -> d
         out = {k: data[k] for k in data.files if k != "config_json"}
         out["config"] = json.loads(str(data["config_json"])) if "config_json" in data.files else {}
     return out
+
+
+def thinned(results: dict, keys, stride: int, name: str) -> dict:
+    """A copy of ``results`` keeping every ``stride``-th step (and the last) of the last
+    axis of each of ``keys`` (curves of one length T), for a committed copy; the kept
+    steps are ``<name>_index`` and T is ``<name>_length`` (read back by :func:`kept_steps`)."""
+    keys = list(keys)
+    T = results[keys[0]].shape[-1]
+    index = np.unique(np.r_[np.arange(0, T, stride), T - 1])
+    out = dict(results)
+    for key in keys:
+        if results[key].shape[-1] != T:
+            raise ValueError(f"{key} has {results[key].shape[-1]} steps, {keys[0]} has {T}")
+        out[key] = results[key][..., index]
+    out.update({f"{name}_index": index, f"{name}_length": np.array(T)})
+    return out
+
+
+def kept_steps(results: dict, name: str, n_steps: int) -> tuple[np.ndarray, int]:
+    """(step indices, full length) of curves thinned by :func:`thinned` under ``name``,
+    or (all ``n_steps`` steps, ``n_steps``) when they were not thinned."""
+    if f"{name}_index" in results:
+        return np.asarray(results[f"{name}_index"]), int(results[f"{name}_length"])
+    return np.arange(n_steps), n_steps
 
 
 def figure_runner(name: str, compute: Callable[[str], dict],

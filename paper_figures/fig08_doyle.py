@@ -22,7 +22,8 @@ from youla_ref import fast, models, train, tree
 from youla_ref.runs import Progress
 from youla_ref.systems import doyle
 
-from .common import band, figure_main, figure_runner, moving_average, running_average
+from .common import (band, figure_main, figure_runner, kept_steps, moving_average,
+                     running_average, thinned)
 from .style import (METHOD_COLOURS, REFERENCE_LINESTYLE, apply_style, figsize, save_figure,
                     units)
 
@@ -101,14 +102,10 @@ def reference(results: dict) -> dict:
     ``PANEL_STRIDE``-th step (and the last), the training losses in single precision, and
     seed ``panel_seed``'s parameters at each panel epoch, from which :func:`reproduce`
     recomputes the curves."""
-    T = results["panel_base"].shape[-1]
-    index = np.unique(np.r_[np.arange(0, T, PANEL_STRIDE), T - 1])
-    out = dict(results)
-    for key in ("panel_youla", "panel_residual", "panel_base", "panel_opt"):
-        out[key] = results[key][..., index]
+    out = thinned(results, ("panel_youla", "panel_residual", "panel_base", "panel_opt"),
+                  PANEL_STRIDE, "panel")
     for key in ("train_loss_youla", "train_loss_residual"):
         out[key] = results[key].astype(np.float32)
-    out.update(panel_index=index, panel_length=np.array(T))
     return out
 
 
@@ -118,8 +115,7 @@ def reproduce(results: dict, epochs: tuple[int, ...] | None = None) -> list[tupl
     policies, at the stored steps (``panel_index`` of a :func:`reference` copy, else all)."""
     cfg = results["config"]
     task = doyle.task()
-    T = int(results.get("panel_length", results["panel_base"].shape[-1]))
-    index = results.get("panel_index", np.arange(T))
+    index, T = kept_steps(results, "panel", results["panel_base"].shape[-1])
     test = doyle.fig8b_test_draw(batch=cfg["test_batch"], horizon=T)
     like = doyle.policy_model(np.random.default_rng(0))          # one model's tree shape
     out = []
@@ -176,8 +172,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     ax.set_xlabel("Training epochs")
     ax.set_ylabel("Training cost")
     ax.set_title("(a) Mean training cost based on short-horizon rollouts", fontsize="small")
-    T = int(results.get("panel_length", results["panel_base"].shape[0]))
-    x = 3.0 * results.get("panel_index", np.arange(T)) / (T - 1)   # test / train horizon
+    index, T = kept_steps(results, "panel", results["panel_base"].shape[0])
+    x = 3.0 * index / (T - 1)                                       # test / train horizon
     axes = [fig.add_subplot(grid[1 + i]) for i in range(3)]
     for i, (axb, epoch) in enumerate(zip(axes, cfg["panel_epochs"])):
         axb.plot(x, results["panel_youla"][i], color=youla, linewidth=lw)

@@ -24,7 +24,7 @@ import numpy as np
 
 from . import cartpole_runs as runs
 from .cartpole_runs import BEST_SEED
-from .common import band, figure_main, figure_runner
+from .common import band, figure_main, figure_runner, kept_steps, thinned
 from .style import (CARTPOLE_FONT_SIZE_UNITS, CARTPOLE_FULL_WIDTH_UNITS, METHOD_COLOURS,
                     REFERENCE_LINESTYLE, apply_style, figsize, save_figure, units)
 
@@ -45,6 +45,7 @@ Y_TOP_C = 10 ** 4.5
 # the labelled masses of (c), the range ends 0.14 and 0.35 kg included; the vertical
 # grid lines are these ticks (the logit axis spaces them unevenly, stretching both ends)
 MASS_TICKS = (0.14, 0.15, 0.2, 0.25, 0.3, 0.34, 0.35)
+LONG_STRIDE = 10       # the committed copy keeps every 10th step of the (b) running averages
 
 
 def compute(scale: str, cache: Path) -> dict:
@@ -73,9 +74,27 @@ def epochs_axis(test_epochs: np.ndarray) -> np.ndarray:
     return np.maximum(test_epochs, 1)
 
 
-def horizon_axis(n_steps: int, n_horizons: float) -> np.ndarray:
-    """x for step k = n_horizons (k - 1) / (n_steps - 1): 'Test horizon/Train horizon'."""
-    return np.linspace(0.0, n_horizons, n_steps)
+def horizon_axis(n_steps: int, n_horizons: float, index: np.ndarray | None = None) -> np.ndarray:
+    """x = n_horizons k / (n_steps - 1) for the steps k = 0 .. n_steps - 1 (or those in
+    ``index``, of a thinned copy): 'Test horizon/Train horizon'."""
+    k = np.arange(n_steps) if index is None else np.asarray(index)
+    return n_horizons * k / (n_steps - 1)
+
+
+def long_axis(results: dict) -> np.ndarray:
+    """The x of the (b) running averages ``long_*``, all steps or a committed copy's."""
+    index, T = kept_steps(results, "long", results["long_base"].shape[-1])
+    return horizon_axis(T, results["config"]["long_episodes"], index)
+
+
+def reference(results: dict) -> dict:
+    """The committed copy of the paper-scale results: the (a) curves in single precision
+    and the (b) running averages at every ``LONG_STRIDE``-th step. The seed-2 models they
+    come from are in the run summaries (``cartpole_runs.write_run_summary``)."""
+    out = thinned(results, [k for k in results if k.startswith("long_")], LONG_STRIDE, "long")
+    for key in [k for k in results if k.startswith("test_") and k != "test_epochs"]:
+        out[key] = runs.single_if_it_fits(results[key])
+    return out
 
 
 def reference_lines(ax, J_base: float, J_opt: float) -> None:
@@ -123,8 +142,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     # (b) long rollouts of the seed-2 models
     n_h = cfg["long_episodes"]
     for key in ("yr", "fl", "base", "tv_lqg"):
-        y = results[f"long_{key}"]
-        ax_b.plot(horizon_axis(len(y), n_h), y, linewidth=units(2), **SWEEP_STYLE[key])
+        ax_b.plot(long_axis(results), results[f"long_{key}"], linewidth=units(2),
+                  **SWEEP_STYLE[key])
     ax_b.set_xlim(0, n_h)
     ax_b.set_yscale("log")
     ax_b.set_ylim(*ylim)
@@ -182,7 +201,7 @@ def clipped(y: np.ndarray, top: float) -> np.ndarray:
     return np.where(np.isfinite(y), np.minimum(y, 10 * top), 10 * top)
 
 
-run = figure_runner(NAME, compute, plot, trains=True)
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -28,6 +28,10 @@ def compute(scale: str, cache: Path) -> dict:
     t0 = time.perf_counter()
     out = runs.trajectories(scale, [key for key, _ in COLUMNS], cache)
     s = runs.settings(scale)
+    # the y-limits, from the base controller's rollout: max over samples and times (as
+    # the authors do); the base's trajectories themselves are not plotted
+    out["xc_limit"] = 0.75 * out.pop("xc_base").max()
+    out["u_limit"] = 0.4 * out.pop("u_base").max()
     return {**out, "wall_seconds": np.array(time.perf_counter() - t0),
             "config": dict(scale=scale, trajectory_episodes=s["trajectory_episodes"],
                            episode=s["episode"])}
@@ -47,8 +51,7 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     # room between the columns: the left's last x tick and the right's first stay apart
     fig.get_layout_engine().set(wspace=0.08)
     grid = fig.add_gridspec(3, 2, height_ratios=[1, 1, 0.32])
-    xc_lim = 0.75 * results["xc_base"].max()     # max over samples and times (as the authors do)
-    u_lim = 0.4 * results["u_base"].max()
+    xc_lim, u_lim = float(results["xc_limit"]), float(results["u_limit"])
     n_h = cfg["trajectory_episodes"]
     handles = []
     for j, (key, title) in enumerate(COLUMNS):
@@ -101,7 +104,18 @@ def description(results: dict) -> str:
             f"rollout.")
 
 
-run = figure_runner(NAME, compute, plot, trains=True)
+def reference(results: dict) -> dict:
+    """The committed copy of the paper-scale results: the trajectories in single
+    precision. The seed-2 models they come from are in the run summaries
+    (``cartpole_runs.write_run_summary``)."""
+    out = dict(results)
+    for key, _ in COLUMNS:
+        for signal in ("xc", "u"):
+            out[f"{signal}_{key}"] = results[f"{signal}_{key}"].astype(np.float32)
+    return out
+
+
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

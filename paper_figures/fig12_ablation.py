@@ -16,7 +16,8 @@ import numpy as np
 
 from . import cartpole_runs as runs
 from .common import band, figure_main, figure_runner
-from .fig10_cartpole import LQG_LABEL, SWEEP_STYLE, epochs_axis, horizon_axis, reference_lines
+from .fig10_cartpole import (LQG_LABEL, SWEEP_STYLE, epochs_axis, long_axis, reference,
+                            reference_lines)
 from .style import (CARTPOLE_COLUMN_WIDTH_UNITS, CARTPOLE_FONT_SIZE_UNITS, METHOD_COLOURS,
                     apply_style, figsize, save_figure, units)
 
@@ -69,13 +70,12 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     ax_l.set_ylabel("Time-averaged test cost")
     ax_l.set_title("(a) Training curves")
     n_h = cfg["long_episodes"]
+    x = long_axis(results)
     for key in KEYS:
-        y = results[f"long_{key}"]
-        ax_r.plot(horizon_axis(len(y), n_h), y, color=COLOURS[key], linewidth=units(2))
+        ax_r.plot(x, results[f"long_{key}"], color=COLOURS[key], linewidth=units(2))
     for key in ("base", "tv_lqg"):
-        y = results[f"long_{key}"]
         style = SWEEP_STYLE[key]
-        ax_r.plot(horizon_axis(len(y), n_h), y, color=style["color"],
+        ax_r.plot(x, results[f"long_{key}"], color=style["color"],
                   linestyle=style["linestyle"], linewidth=units(2))
     ax_r.set_xlim(0, n_h)
     ax_r.set_ylim(*ylim)
@@ -100,7 +100,7 @@ def description(cfg: dict) -> str:
             f"time-varying LQG with known mass dashed.")
 
 
-run = figure_runner(NAME, compute, plot, trains=True)
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from paper_figures import common, fig07_nonlinear, fig08_doyle
+from paper_figures import (cartpole_runs, common, fig07_nonlinear, fig08_doyle, fig10_cartpole,
+                           fig11_trajectories, fig12_ablation)
 
 REPO = Path(__file__).resolve().parents[2]
 REFERENCE = REPO / "paper_figures" / "reference"
 COMMITTED = sorted((REFERENCE / "results").glob("*_paper.npz"))
+SUMMARIES = sorted((REFERENCE / "runs").glob("paper_*.npz"))
 BUDGET_BYTES = 3_000_000          # runs/ + results/: about 3 MB in all
 
 TINY8 = dict(fig08_doyle.SETTINGS["quick"], epochs=8, batch=4, window=50, episode=100,
@@ -67,12 +69,71 @@ def test_from_reference_needs_the_paper_scale():
         fig08_doyle.run("quick", from_reference=True)
 
 
+TINY_CARTPOLE = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
+                     test_horizon=40, save_every=2, progress_seconds=1e9,
+                     bb_learning_rates=(1e-3,), long_episodes=2, sweep_episodes=1,
+                     sweep_per_range=2, sweep_batch=2, trajectory_episodes=1)
+
+
+def test_cartpole_paper_scale_writes_summaries_and_copies_that_redraw(monkeypatch, tmp_path):
+    """At a tiny 'paper' scale: Figs 10-12 train the five runs, each finished run writes its
+    summary with its seed-2 model, whose stored test cost that model reproduces; each figure
+    writes a committed copy, and --from-reference redraws it with an empty cache."""
+    monkeypatch.setitem(cartpole_runs.SETTINGS, "paper", TINY_CARTPOLE)
+    monkeypatch.setattr(common, "REFERENCE_RESULTS", tmp_path / "results")
+    monkeypatch.setattr(cartpole_runs, "REFERENCE_RUNS", tmp_path / "runs")
+    for module in (fig10_cartpole, fig11_trajectories, fig12_ablation):
+        written = module.run("paper", tmp_path / "figs", cache=tmp_path / "cache")
+        assert tmp_path / "results" / f"{module.NAME}_paper.npz" in written
+    for key in cartpole_runs.MAIN_ARCHITECTURES:
+        summary = cartpole_runs.read_run_summary("paper", key)
+        assert summary["config"]["epochs_done"] == TINY_CARTPOLE["epochs"]
+        assert summary["theta_seed2"].dtype == np.float32
+        _assert_summary_reproduced(summary)
+        # the rounded model is the trained one to single precision
+        np.testing.assert_allclose(summary["seed2_test_cost"], summary["seed2_test_cost_trained"],
+                                   rtol=1e-5)
+    long = common.load_results(tmp_path / "results" / "fig10_cartpole_paper.npz")
+    assert long["long_yr"].shape == long["long_index"].shape and long["long_index"][0] == 0
+    assert long["long_index"][-1] == int(long["long_length"]) - 1
+    for module in (fig10_cartpole, fig11_trajectories, fig12_ablation):
+        drawn = module.run("paper", tmp_path / "redrawn", cache=tmp_path / "empty",
+                           from_reference=True)
+        assert [p.suffix for p in drawn] == [".pdf", ".png"]
+    assert not (tmp_path / "empty").exists()                      # nothing computed
+
+
+def _assert_summary_reproduced(summary):
+    for label, recomputed, stored in cartpole_runs.reproduce_seed(summary):
+        np.testing.assert_allclose(recomputed, stored, rtol=1e-9, atol=0, err_msg=label)
+
+
 @pytest.mark.parametrize("path", COMMITTED, ids=[p.name for p in COMMITTED])
 def test_committed_reference_reproduces_its_final_costs(path):
-    module = importlib.import_module(f"paper_figures.{path.name.removesuffix('_paper.npz')}")
+    name = path.name.removesuffix("_paper.npz")
+    module = importlib.import_module(f"paper_figures.{name}")
     results = common.load_results(path)
-    final = results["config"]["panel_epochs"][-1]
-    _assert_reproduced(module, results, epochs=(final,))
+    if not hasattr(module, "reproduce"):         # Figs 10-12: their models are in runs/
+        assert results["config"]["scale"] == "paper"
+        return
+    # Fig 8: the last panel epoch only (every epoch: the tiny test above)
+    epochs = (results["config"]["panel_epochs"][-1],) if name == "fig08_doyle" else None
+    _assert_reproduced(module, results, epochs=epochs)
+
+
+@pytest.mark.parametrize("path", SUMMARIES, ids=[p.name for p in SUMMARIES])
+def test_committed_run_summary_loads_and_its_model_reproduces_its_test_cost(path):
+    scale, key = path.stem.split("_", 1)
+    summary = cartpole_runs.read_run_summary(scale, key)
+    cfg = summary["config"]
+    assert cfg["key"] == key and cfg["scale"] == scale == "paper"
+    n_tests, seeds = summary["test_cost"].shape
+    assert seeds == len(cfg["seeds"]) and summary["test_epochs"].shape == (n_tests,)
+    assert summary["train_loss"].shape == (cfg["epochs_done"], seeds)
+    assert summary["test_epochs"][-1] == cfg["epochs_done"]
+    np.testing.assert_allclose(summary["test_cost"][-1], summary["final_test_cost"], rtol=1e-6)
+    if "theta_seed2" in summary:
+        _assert_summary_reproduced(summary)
 
 
 def test_reference_folder_is_within_its_budget():
@@ -89,3 +150,11 @@ def test_cli_from_reference_without_a_reference_is_one_line(tmp_path):
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "python -m paper_figures fig7 --scale paper" in lines[0], result.stderr
+
+
+def test_summary_curves_keep_double_precision_only_where_single_overflows():
+    small = np.array([[1.0, np.inf], [np.nan, 3.0e38]])
+    assert cartpole_runs.single_if_it_fits(small).dtype == np.float32
+    huge = np.array([1.0, 4.3e128])
+    kept = cartpole_runs.single_if_it_fits(huge)
+    assert kept.dtype == np.float64 and kept[1] == 4.3e128
