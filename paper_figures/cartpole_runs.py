@@ -57,19 +57,21 @@ SCHEDULES = {"yr": (1e-3, (0.5, 0.875)), "lr": (1e-3, (0.5, 0.875)), "fr": (1e-3
              "nf": (1e-3, (0.75, 0.875)), "fl": (1e-2, (0.75, 0.875))}
 BLACK_BOX_DROPS = (0.75, 0.875)
 
-# docs/experiments.md (paper); the quick scale keeps windows, episodes, the test-set
+# docs/experiments.md (paper; ``bb_screen_epochs``: Fig 13's reduced protocol, every
+# black-box learning rate trained to that epoch, the best per model on to ``epochs``;
+# None: every rate to ``epochs``); the quick scale keeps windows, episodes, the test-set
 # construction, the model sizes and the drop fractions, with fewer seeds, epochs,
 # masses and learning rates and a one-episode test (docs/reproduction.md). The tests were half
 # of the quick runs' time at the paper's 1600 steps.
 SETTINGS = {
     "paper": dict(seeds=(0, 1, 2, 5, 6, 7), epochs=1600, batch=64, window=200, episode=800,
                   test_every=5, test_horizon=1600, save_every=25, progress_seconds=60.0,
-                  bb_learning_rates=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2),
+                  bb_learning_rates=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2), bb_screen_epochs=400,
                   long_episodes=12, sweep_episodes=8, sweep_per_range=50, sweep_batch=50,
                   trajectory_episodes=8),
     "quick": dict(seeds=(0, 2), epochs=16, batch=16, window=200, episode=800,
                   test_every=4, test_horizon=800, save_every=8, progress_seconds=10.0,
-                  bb_learning_rates=(1e-3, 1e-2),
+                  bb_learning_rates=(1e-3, 1e-2), bb_screen_epochs=None,
                   long_episodes=3, sweep_episodes=2, sweep_per_range=4, sweep_batch=8,
                   trajectory_episodes=2),
 }

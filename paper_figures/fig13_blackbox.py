@@ -7,10 +7,14 @@ neither the models nor the sweep are specified. We train the choices of
 docs/experiments.md: an LSTM of 154 hidden units and an MLP on a tapped delay line of
 10 measurements and 10 controls (2 x 300 relu), each over the learning rates of the
 sweep x the cart-pole seeds, with the cart-pole training loop (non-finite updates
-skipped and recorded).
+skipped and recorded). At the paper scale the sweep follows a reduced protocol
+(``bb_screen_epochs`` of the cart-pole settings; docs/experiments.md): every learning rate
+is trained to epoch 400, and the rate whose best seed scores lowest there
+(:func:`screening_choice`) is trained on to 1600.
 
 Panels (MLP | LSTM), shared log y: every run's test cost during training as a thin line
-coloured by learning rate, the best run (lowest mean of its last 5 tests) thick, the
+coloured by learning rate, the chosen rate's best run (lowest mean of its last 5 tests)
+thick, the
 Youla-γREN band, Base and LQG (known m_p) dashed. Values above the top (or not finite)
 are drawn at the top and marked.
 
@@ -37,22 +41,51 @@ BEST_OF_LAST = 5
 
 
 def compute(scale: str, cache: Path) -> dict:
+    """Train (or read) the sweep by the scale's protocol (``bb_screen_epochs``): every
+    learning rate to the screening epoch, then the best rate per model on to the full run
+    (:func:`screening_choice`); without a screening epoch every rate runs in full."""
     t0 = time.perf_counter()
     s = runs.settings(scale)
+    screen = s["bb_screen_epochs"]
     keys = [runs.bb_key(a, lr) for a in runs.BLACK_BOX for lr in s["bb_learning_rates"]]
-    curves = runs.test_curves(scale, ["yr"] + keys, cache)
+    states = {key: runs.trained(scale, key, cache, until=screen)[1] for key in keys}
+    chosen = {}
+    for arch in runs.BLACK_BOX:
+        rate = screening_choice({lr: states[runs.bb_key(arch, lr)] for lr in s["bb_learning_rates"]},
+                                screen)
+        chosen[arch] = rate
+        if screen is not None:                                     # on to the full run
+            key = runs.bb_key(arch, rate)
+            states[key] = runs.trained(scale, key, cache)[1]
+    yr = runs.test_curves(scale, ["yr"], cache)
     refs = runs.test_references(scale)
-    skipped = {}
-    for key in keys:
-        _, state = runs.trained(scale, key, cache)
-        skipped[key] = np.array(state.skipped, dtype=np.int64).reshape(-1, 2)
-    return {"test_epochs": curves["test_epochs"], "test_yr": curves["yr"],
-            **{f"test_{k}": curves[k] for k in keys},
-            **{f"skipped_{k}": v for k, v in skipped.items()},
-            "J_base": refs["J_base"], "J_opt": refs["J_opt"],
-            "wall_seconds": np.array(time.perf_counter() - t0),
-            "config": dict(scale=scale, notice=NOTICE, keys=keys,
+    out = {"test_epochs": yr["test_epochs"], "test_yr": yr["yr"],
+           "J_base": refs["J_base"], "J_opt": refs["J_opt"]}
+    for key, state in states.items():
+        out[f"test_{key}"] = np.array(state.test_cost)
+        out[f"epochs_{key}"] = np.array(state.test_epochs)
+        out[f"skipped_{key}"] = np.array(state.skipped, dtype=np.int64).reshape(-1, 2)
+    return {**out, "wall_seconds": np.array(time.perf_counter() - t0),
+            "config": dict(scale=scale, notice=NOTICE, keys=keys, chosen=chosen,
                            **{k: v for k, v in s.items()})}
+
+
+def screening_choice(states: dict, screen: int | None) -> float:
+    """The learning rate whose best seed has the lowest :func:`best_run` score over the
+    tests up to epoch ``screen`` (all tests when None). ``states``: {rate: TrainState}."""
+    scores = {}
+    for rate, state in states.items():
+        epochs, cost = np.array(state.test_epochs), np.array(state.test_cost)
+        upto = cost if screen is None else cost[epochs <= screen]
+        scores[rate] = best_run(upto)[1]
+    return min(scores, key=scores.get)
+
+
+def reference(results: dict) -> dict:
+    """The committed copy of the paper-scale results: every curve, in single precision
+    where its values fit (``cartpole_runs.single_if_it_fits``)."""
+    return {k: runs.single_if_it_fits(v) if k.startswith("test_") and k != "test_epochs" else v
+            for k, v in results.items()}
 
 
 def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:
@@ -78,23 +111,23 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     axes = [fig.add_subplot(grid[0, 0])]
     axes.append(fig.add_subplot(grid[0, 1], sharey=axes[0]))
     for ax, arch in zip(axes, runs.BLACK_BOX):
-        best = None
         for rate, colour in zip(rates, RATE_COLOURS):
-            Y = results[f"test_{runs.bb_key(arch, rate)}"]
+            key = runs.bb_key(arch, rate)
+            Y, xk = results[f"test_{key}"], epochs_axis(results[f"epochs_{key}"])
             for s in range(Y.shape[1]):
                 y = Y[:, s]
                 over = ~np.isfinite(y) | (y > top)
-                ax.plot(x, np.where(over, top, y), color=colour, alpha=0.4,
+                ax.plot(xk, np.where(over, top, y), color=colour, alpha=0.4,
                         linewidth=units(1), label=f"$\\eta_0$ = {rate:g}" if s == 0 else None)
-                ax.plot(x[over], np.full(over.sum(), top), linestyle="none", marker="^",
+                ax.plot(xk[over], np.full(over.sum(), top), linestyle="none", marker="^",
                         markersize=units(4), color=colour, alpha=0.6)
-            s_best, score = best_run(Y)
-            if best is None or score < best[2]:
-                best = (rate, s_best, score, colour)
-        rate, s_best, score, colour = best
-        y = results[f"test_{runs.bb_key(arch, rate)}"][:, s_best]
-        ax.plot(x, np.where(np.isfinite(y), np.minimum(y, top), top), color=colour,
-                linewidth=units(2.5), label="best run")
+        rate = cfg["chosen"][arch]
+        key = runs.bb_key(arch, rate)
+        s_best, _ = best_run(results[f"test_{key}"])
+        colour = RATE_COLOURS[list(rates).index(rate)]
+        y = results[f"test_{key}"][:, s_best]
+        ax.plot(epochs_axis(results[f"epochs_{key}"]), np.where(np.isfinite(y), np.minimum(y, top), top),
+                color=colour, linewidth=units(2.5), label="best run")
         band(ax, x, results["test_yr"], METHOD_COLOURS["youla"], label="Youla-$\\gamma$REN",
              linewidth=units(2))
         reference_lines(ax, J_base, J_opt)
@@ -114,10 +147,28 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     foot.text(0.5, 0.0, f"Fig. 13, {NOTICE}.", ha="center", va="bottom", fontsize="small",
               style="italic", transform=foot.transAxes)
     assert LQG_LABEL in labels
-    return save_figure(fig, out_dir, NAME, description=f"Fig. 13 ({NOTICE})")
+    return save_figure(fig, out_dir, NAME, description=description(cfg))
 
 
-run = figure_runner(NAME, compute, plot, trains=True)
+def description(cfg: dict) -> str:
+    """The figure's caption (PNG/PDF metadata): the notice and the sweep's protocol."""
+    rates = ", ".join(f"{r:g}" for r in cfg["bb_learning_rates"])
+    chosen = "; ".join(f"{runs.LABELS[a]} {cfg['chosen'][a]:g}" for a in runs.BLACK_BOX)
+    n = len(cfg["seeds"])
+    if cfg["bb_screen_epochs"] is None:
+        protocol = (f"every learning rate ({rates}) x {n} seeds trained for {cfg['epochs']} "
+                    f"epochs")
+    else:
+        protocol = (f"reduced protocol: every learning rate ({rates}) x {n} seeds trained to "
+                    f"epoch {cfg['bb_screen_epochs']} (its thin lines end there), then the rate "
+                    f"whose best seed has the lowest mean of its last {BEST_OF_LAST} tests up to "
+                    f"that epoch trained on to {cfg['epochs']}")
+    return (f"Fig. 13 ({cfg['scale']} scale; {NOTICE}): black-box policies on the cart-pole, "
+            f"test cost during training; {protocol}. Best rates: {chosen}; the thick line is "
+            f"that rate's best seed (lowest mean of its last {BEST_OF_LAST} tests).")
+
+
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
 
 
 def main(argv: list[str] | None = None) -> None:

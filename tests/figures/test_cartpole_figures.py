@@ -13,7 +13,7 @@ from youla_ref import fast, train, tree
 from youla_ref.systems import cartpole as cp
 
 TINY = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
-            test_horizon=40, save_every=2, progress_seconds=1e9, bb_learning_rates=(1e-3,),
+            test_horizon=40, save_every=2, progress_seconds=1e9, bb_learning_rates=(1e-3,), bb_screen_epochs=None,
             long_episodes=2, sweep_episodes=1, sweep_per_range=2, sweep_batch=2,
             trajectory_episodes=1)
 
@@ -169,6 +169,31 @@ def test_cost_sums_rejects_empty_noise_chunks():
 def test_best_run_counts_non_finite_tests_as_infinite():
     curves = np.array([[5.0, 1.0], [4.0, np.inf], [3.0, 1.0]])
     assert fig13_blackbox.best_run(curves, last=2) == (0, 3.5)
+
+
+def test_screening_choice_scores_each_rate_by_its_best_seed_up_to_the_screen():
+    class State:                                   # the two fields screening_choice reads
+        def __init__(self, cost):
+            self.test_epochs, self.test_cost = [0, 2, 4, 6], cost
+    states = {1e-3: State([[9, 9], [9, 2], [9, 2], [9, 9]]),      # best seed: 2, 2 up to 4
+              1e-2: State([[9, 9], [3, 9], [3, 9], [0, 0]])}      # 3, 3 up to 4; 0 at 6
+    assert fig13_blackbox.screening_choice(states, screen=4) == 1e-3
+    assert fig13_blackbox.screening_choice(states, screen=None) == 1e-2
+
+
+def test_fig13_reduced_protocol_continues_only_the_chosen_rates(monkeypatch, tmp_path):
+    monkeypatch.setitem(cartpole_runs.SETTINGS, "quick",
+                        dict(TINY, epochs=4, bb_learning_rates=(1e-3, 1e-2), bb_screen_epochs=2))
+    results = fig13_blackbox.compute("quick", tmp_path)
+    for arch in cartpole_runs.BLACK_BOX:
+        chosen = results["config"]["chosen"][arch]
+        states = {}
+        for rate in (1e-3, 1e-2):
+            key = cartpole_runs.bb_key(arch, rate)
+            assert results[f"epochs_{key}"][-1] == (4 if rate == chosen else 2), key
+            states[rate] = cartpole_runs.trained("quick", key, tmp_path, _silent)[1]
+        assert fig13_blackbox.screening_choice(states, screen=2) == chosen
+    assert "reduced protocol" in fig13_blackbox.description(results["config"])
 
 
 @pytest.mark.parametrize("module", [fig10_cartpole, fig11_trajectories, fig12_ablation,

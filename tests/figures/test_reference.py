@@ -71,7 +71,7 @@ def test_from_reference_needs_the_paper_scale():
 
 TINY_CARTPOLE = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
                      test_horizon=40, save_every=2, progress_seconds=1e9,
-                     bb_learning_rates=(1e-3,), long_episodes=2, sweep_episodes=1,
+                     bb_learning_rates=(1e-3,), bb_screen_epochs=None, long_episodes=2, sweep_episodes=1,
                      sweep_per_range=2, sweep_batch=2, trajectory_episodes=1)
 
 
