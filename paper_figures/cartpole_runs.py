@@ -575,7 +575,8 @@ def command_line() -> argparse.ArgumentParser:
         prog="python -m paper_figures.cartpole_runs", description=__doc__.splitlines()[0],
         formatter_class=HelpFormatter,
         epilog="Warning: --scale paper trains as in the paper; on a 2-core machine the five "
-               "architectures take about 8 h, the black-box sweep 17-34 h more. --scale quick "
+               "architectures take about 8 h, the black-box sweep about 15 h more (Fig 13's reduced "
+               "protocol, two runs at a time). --scale quick "
                "(the default) trains every run in a few minutes.")
     parser.add_argument("keys", nargs="*", default=[],
                         help="runs, e.g. yr fl bb_lstm_lr0.001 (none given: every run of the scale)")

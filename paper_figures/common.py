@@ -36,7 +36,7 @@ REFERENCE_RESULTS = Path(__file__).resolve().parent / "reference" / "results"   
 # Wall time of ``--scale paper`` on a 2-core Xeon @ 2.00GHz, one process
 # (docs/reproduction.md); shown by ``--help``.
 PAPER_TIME = ("Warning: --scale paper trains as in the paper, on a 2-core machine 1.5-3 h "
-              "for Figs 7-8, 8 h for Figs 10-12 (shared cart-pole runs) and 17-34 h more for "
+              "for Figs 7-8, 8 h for Figs 10-12 (shared cart-pole runs) and about 15 h more for "
               "Fig 13; --scale quick (the default) makes every figure in about 5 min.")
 
 __all__ = ["SCALES", "DEFAULT_OUT", "CACHE_ENV", "REFERENCE_RESULTS", "PAPER_TIME", "cache_dir", "MissingResults",
