@@ -123,15 +123,18 @@ def kept_steps(results: dict, name: str, n_steps: int) -> tuple[np.ndarray, int]
 
 def figure_runner(name: str, compute: Callable[[str], dict],
                   plot: Callable[[dict, Path], list[Path]], per_scale: bool = True, *,
-                  trains: bool = False, reference: Callable[[dict], dict] | None = None):
+                  trains: bool = False, reference: Callable[[dict], dict] | None = None,
+                  expand: Callable[[dict], dict] | None = None):
     """``run(scale, out_dir, plot_only, cache, from_reference) -> list[Path]`` for one
     figure (see module doc).
 
     A figure that trains (``trains=True``) may ship its paper-scale results: ``reference``
     shrinks the results to the committed copy ``paper_figures/reference/results/
     <name>_paper.npz`` (written whenever the paper scale is computed), and
-    ``from_reference=True`` draws from that copy without training. A figure that does not
-    train simply computes at the paper scale (seconds)."""
+    ``from_reference=True`` draws from that copy without training. What takes seconds to
+    recompute from the stored parameters (rollouts) may be left out of the copy and put
+    back by ``expand(copy) -> results`` before drawing. A figure that does not train
+    simply computes at the paper scale (seconds)."""
     short = re.sub(r"^fig0*(\d+).*", r"fig\1", name)            # fig03_example1 -> fig3
 
     def run(scale: str = "quick", out_dir: Path | str = DEFAULT_OUT, plot_only: bool = False,
@@ -146,7 +149,7 @@ def figure_runner(name: str, compute: Callable[[str], dict],
             remedy = (f"make them with `python -m paper_figures {short} --scale paper` (hours "
                       "of training)" + ("" if reference else "; this figure ships none yet"))
             results = load_results(REFERENCE_RESULTS / f"{name}_paper.npz", remedy=remedy)
-            return plot(results, out_dir)
+            return plot(results if expand is None else expand(results), out_dir)
         if plot_only:
             command = f"python -m paper_figures {short}" + (f" --scale {scale}" if per_scale else "")
             results = load_results(results_path, remedy=f"make them with `{command}`")

@@ -62,17 +62,11 @@ def compute(scale: str, cache: Path) -> dict:
     # docs/experiments.md)
     zero = models.zero_map(2, 1)
     J_base = _test_cost_of(task, zero, test)
-    # (b): seed 0's final model and the base controller on the same ICs and noise
-    fig_b = nl.fig7b_set(batch=FIG7B_BATCH, horizon=HORIZON)
-    youla = _rollout(task, policy, train.select_seed(state.theta, 0), fig_b, prepared=False)
-    base = _rollout(task, policy, zero, fig_b, prepared=True)
     return {
         "test_epochs": np.array(state.test_epochs), "test_cost": np.array(state.test_cost),
         "train_loss": np.array(state.train_loss), "J_base": np.array(J_base),
-        "t": np.arange(HORIZON) * nl.DT,
-        "u_youla": youla.u[:, 0, :], "x2_youla": youla.x[:-1, 1, :],
-        "u_base": base.u[:, 0, :], "x2_base": base.x[:-1, 1, :],
-        "u_max": np.array(nl.U_MAX), "wall_seconds": np.array(time.perf_counter() - t0),
+        **rollouts_b(train.select_seed(state.theta, 0)),
+        "wall_seconds": np.array(time.perf_counter() - t0),
         "theta_seed0": tree.flatten(train.select_seed(state.theta, 0)),
         # after the last update (the last in-training test comes before it)
         "final_test_cost": train.test_cost(task, policy, state.theta, test, S,
@@ -85,22 +79,46 @@ def _test_set(s: dict) -> train.TestSet:
     return train.TestSet(*nl.test_set(batch=s["test_batch"], horizon=HORIZON))
 
 
+ROLLOUT_KEYS = ("t", "u_youla", "x2_youla", "u_base", "x2_base", "u_max")
+
+
+def rollouts_b(theta_seed0) -> dict:
+    """(b): seed 0's final model and the base controller on the same ICs and noise
+    (``FIG7B_BATCH`` rollouts of ``HORIZON`` steps): ``u_*``, ``x2_*`` (T, B), ``t``, ``u_max``."""
+    task, policy = nl.task(), cl.Policy("youla")
+    fig_b = nl.fig7b_set(batch=FIG7B_BATCH, horizon=HORIZON)
+    youla = _rollout(task, policy, theta_seed0, fig_b, prepared=False)
+    base = _rollout(task, policy, models.zero_map(2, 1), fig_b, prepared=True)
+    return {"t": np.arange(HORIZON) * nl.DT,
+            "u_youla": youla.u[:, 0, :], "x2_youla": youla.x[:-1, 1, :],
+            "u_base": base.u[:, 0, :], "x2_base": base.x[:-1, 1, :],
+            "u_max": np.array(nl.U_MAX)}
+
+
 def reference(results: dict) -> dict:
-    """The committed copy of the paper-scale results: the curves and the (b) rollouts in
-    single precision; seed 0's final parameters, from which :func:`reproduce` recomputes
-    its final test cost, and every seed's final test cost (``final_test_cost``, after the
-    last update) in double precision."""
-    out = dict(results)
-    for key in ("test_cost", "train_loss", "u_youla", "x2_youla", "u_base", "x2_base"):
+    """The committed copy of the paper-scale results (about 380 kB): the curves in single
+    precision; seed 0's final parameters, from which :func:`reproduce` recomputes its final
+    test cost and :func:`expand` the (b) rollouts (a fraction of a second); every seed's
+    final test cost (``final_test_cost``, after the last update) in double precision."""
+    out = {k: v for k, v in results.items() if k not in ROLLOUT_KEYS}
+    for key in ("test_cost", "train_loss"):
         out[key] = results[key].astype(np.float32)
     return out
+
+
+def expand(copy: dict) -> dict:
+    """A committed copy with its (b) rollouts recomputed from seed 0's stored parameters."""
+    return {**copy, **rollouts_b(_seed0(copy))}
+
+
+def _seed0(results: dict):
+    return tree.unflatten(nl.policy_model(np.random.default_rng(0)), results["theta_seed0"])
 
 
 def reproduce(results: dict, epochs=None) -> list[tuple]:
     """``[(label, recomputed, stored)]``: seed 0's final test cost from its stored parameters."""
     cfg = results["config"]
-    theta = tree.unflatten(nl.policy_model(np.random.default_rng(0)), results["theta_seed0"])
-    J = train.test_cost(nl.task(), cl.Policy("youla"), theta, _test_set(cfg), None,
+    J = train.test_cost(nl.task(), cl.Policy("youla"), _seed0(results), _test_set(cfg), None,
                         prepare=fast.prepare_forward)
     return [("seed 0, final test cost", np.atleast_1d(J),
              np.atleast_1d(results["final_test_cost"][0]))]
@@ -185,7 +203,7 @@ def description(cfg: dict) -> str:
             f"(the authors' plot stops at 2000 of 2500 epochs).")
 
 
-run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference, expand=expand)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -8,9 +8,6 @@ reproduce the costs it stores to 1e-9; the whole folder stays within its size bu
 from __future__ import annotations
 
 import importlib
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +57,12 @@ def test_fig7_reference_reproduces_seed_0s_final_test_cost(monkeypatch, tmp_path
     fig07_nonlinear.run("paper", tmp_path / "figs", cache=tmp_path / "cache")
     results = common.load_results(tmp_path / "reference" / "fig07_nonlinear_paper.npz")
     assert results["test_cost"].dtype == np.float32                # the shrunken copy
+    assert "u_youla" not in results                                # (b) left out ...
     _assert_reproduced(fig07_nonlinear, results)
+    full = common.load_results(tmp_path / "cache" / "figures" / "fig07_nonlinear_paper.npz")
+    expanded = fig07_nonlinear.expand(results)                     # ... and recomputed
+    for key in fig07_nonlinear.ROLLOUT_KEYS:
+        np.testing.assert_allclose(expanded[key], full[key], rtol=0, atol=1e-12, err_msg=key)
     assert (tmp_path / "cache" / "fig07_runs" / "paper.npz").exists()   # resumable run file
 
 
@@ -142,14 +144,14 @@ def test_reference_folder_is_within_its_budget():
     assert total < BUDGET_BYTES, f"paper_figures/reference/ runs and results: {total / 1e6:.2f} MB"
 
 
-def test_cli_from_reference_without_a_reference_is_one_line(tmp_path):
-    result = subprocess.run(
-        [sys.executable, "-m", "paper_figures", "fig7", "--from-reference", "--out", str(tmp_path)],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
-        env={**os.environ, "MPLBACKEND": "Agg"})
-    assert result.returncode == 1
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "python -m paper_figures fig7 --scale paper" in lines[0], result.stderr
+def test_cli_from_reference_without_a_reference_is_one_line(monkeypatch, capsys, tmp_path):
+    """The figure command, with no committed copy to draw from: exit 1, one line naming
+    the command that makes it."""
+    from paper_figures.__main__ import main
+    monkeypatch.setattr(common, "REFERENCE_RESULTS", tmp_path / "none")
+    assert main(["fig7", "--from-reference", "--out", str(tmp_path)]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "python -m paper_figures fig7 --scale paper" in lines[0], lines
 
 
 def test_summary_curves_keep_double_precision_only_where_single_overflows():
