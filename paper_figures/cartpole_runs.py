@@ -354,12 +354,18 @@ def _sweep_block(name: str, learned, block: np.ndarray, data: cp.TestSet, horizo
 def trajectories(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
     """Fig 11 rollouts: x_c and u (T, 3) for the seed-2 models and the base."""
     s = settings(scale)
-    data = cp.trajectory_set(cp.FIG11_MASSES, s["trajectory_episodes"] * s["episode"], TEST_SEED)
+    controllers = {key: best_controller(scale, key, cache, progress) for key in keys}
+    controllers["base"] = (cl.Policy("youla"), models.zero_map(cp.ny, cp.nu))
+    return trajectories_of(controllers, s["trajectory_episodes"] * s["episode"])
+
+
+def trajectories_of(controllers: dict, horizon: int) -> dict:
+    """x_c and u (horizon, 3) of each {name: (policy, prepared model)} from x0 = x0_max
+    at the three masses of Fig 11 (``cartpole.FIG11_MASSES``), with one noise draw."""
+    data = cp.trajectory_set(cp.FIG11_MASSES, horizon, TEST_SEED)
     out = {"m_p": data.m_p}
-    zero = models.zero_map(cp.ny, cp.nu)
-    runs = [(key, best_controller(scale, key, cache, progress)) for key in keys]
-    for key, (policy, model) in runs + [("base", (cl.Policy("youla"), zero))]:
-        task = cp.task(data.m_p)
+    task = cp.task(data.m_p)
+    for key, (policy, model) in controllers.items():
         state0 = cl.initial_state(task, policy, model, data.x0)
         traj = cl.simulate(task, policy, model, state0, data.W, data.V, prepared=True)
         out[f"xc_{key}"], out[f"u_{key}"] = traj.x[:-1, 0, :], traj.u[:, 0, :]
@@ -488,13 +494,21 @@ def seed_record(scale: str, policy: cl.Policy, state: train.TrainState) -> dict:
             "seed2_test_cost_trained": cost(model)}
 
 
+def summary_model(summary: dict) -> tuple[cl.Policy, Any]:
+    """(policy, parameters) of the seed-2 model a run summary stores (:func:`seed_record`)."""
+    if "theta_seed2" not in summary:
+        raise ValueError(f"the summary of {summary['config']['key']!r} stores no model: only a "
+                         f"finished run of {ROLLED_OUT} does")
+    policy, like = cp.architecture(parse_key(summary["config"]["key"])[0],
+                                   np.random.default_rng(0))             # the tree's shape
+    return policy, tree.unflatten(like, summary["theta_seed2"])
+
+
 def reproduce_seed(summary: dict) -> list[tuple]:
     """``[(label, recomputed, stored)]``: the test cost of the stored seed-2 model of a
     run summary, recomputed from its parameters on the test set of its settings."""
     cfg = summary["config"]
-    arch = parse_key(cfg["key"])[0]
-    policy, like = cp.architecture(arch, np.random.default_rng(0))      # the tree's shape
-    theta = tree.unflatten(like, summary["theta_seed2"])
+    policy, theta = summary_model(summary)
     s = cfg["settings"]
     data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"])
     J = train.test_cost(cp.task(cp.masses(s["batch"])), policy, theta,

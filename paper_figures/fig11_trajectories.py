@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from youla_ref import fast
+
 from . import cartpole_runs as runs
 from .common import figure_main, figure_runner
 from .fig10_cartpole import horizon_axis
@@ -105,17 +107,25 @@ def description(results: dict) -> str:
 
 
 def reference(results: dict) -> dict:
-    """The committed copy of the paper-scale results: the trajectories in single
-    precision. The seed-2 models they come from are in the run summaries
-    (``cartpole_runs.write_run_summary``)."""
-    out = dict(results)
+    """The committed copy of the paper-scale results: the masses, the y-limits and the
+    settings; :func:`expand` recomputes the trajectories (seconds) from the seed-2 models
+    of the run summaries (``cartpole_runs.write_run_summary``)."""
+    return {k: v for k, v in results.items() if not k.startswith(("xc_", "u_")) or
+            k.endswith("_limit")}
+
+
+def expand(copy: dict) -> dict:
+    """A committed copy with the trajectories of the run summaries' seed-2 models, which
+    are single-precision roundings of the trained ones (``cartpole_runs.seed_record``)."""
+    controllers = {}
     for key, _ in COLUMNS:
-        for signal in ("xc", "u"):
-            out[f"{signal}_{key}"] = results[f"{signal}_{key}"].astype(np.float32)
-    return out
+        policy, theta = runs.summary_model(runs.read_run_summary("paper", key))
+        controllers[key] = (policy, fast.prepare_forward(theta)[0])
+    cfg = copy["config"]
+    return {**copy, **runs.trajectories_of(controllers, cfg["trajectory_episodes"] * cfg["episode"])}
 
 
-run = figure_runner(NAME, compute, plot, trains=True, reference=reference)
+run = figure_runner(NAME, compute, plot, trains=True, reference=reference, expand=expand)
 
 
 def main(argv: list[str] | None = None) -> None:

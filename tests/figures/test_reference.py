@@ -95,6 +95,15 @@ def test_cartpole_paper_scale_writes_summaries_and_copies_that_redraw(monkeypatc
         # the rounded model is the trained one to single precision
         np.testing.assert_allclose(summary["seed2_test_cost"], summary["seed2_test_cost_trained"],
                                    rtol=1e-5)
+    # Fig 11's copy keeps no trajectories: they are rolled out again from the summaries'
+    # (rounded) seed-2 models, and agree with the trained models' to rounding
+    copy = common.load_results(tmp_path / "results" / "fig11_trajectories_paper.npz")
+    assert not any(k.startswith(("xc_yr", "u_yr")) for k in copy)
+    full = common.load_results(tmp_path / "cache" / "figures" / "fig11_trajectories_paper.npz")
+    again = fig11_trajectories.expand(copy)
+    for key in ("xc_yr", "u_yr", "xc_fl", "u_fl"):
+        scale = np.abs(full[key]).max()
+        np.testing.assert_allclose(again[key], full[key], rtol=0, atol=1e-5 * scale, err_msg=key)
     long = common.load_results(tmp_path / "results" / "fig10_cartpole_paper.npz")
     assert long["long_yr"].shape == long["long_index"].shape and long["long_index"][0] == 0
     assert long["long_index"][-1] == int(long["long_length"]) - 1
