@@ -10,6 +10,9 @@
   (loss, every gradient array, final state; 1e-12) in the nonlinear, cart-pole and
   Doyle loops, for every REN kind and activation, one model and an ensemble; its
   gradient passes central differences; misuse is refused.
+- ``fast.nonlinear``: the nonlinear example's window loop equals the reference window
+  (1e-12) for every REN kind and activation, one model and an ensemble, short horizons;
+  its gradient passes central differences.
 - ``fast.recurrent``: the LSTM and MLP windows in buffers equal the reference window
   (loss, every gradient array, final state; 1e-12), one model and an ensemble, for
   every architecture, with and without filters, per-sample and shared plants, short
@@ -32,6 +35,7 @@ from youla_ref import loop as cl
 from youla_ref import blocks, fast, gradcheck, lstm, models, ren, train, tree
 from youla_ref.fast import equilibrium as feq
 from youla_ref.fast import fused, recurrent, window
+from youla_ref.fast import nonlinear as fnl
 from youla_ref.systems import cartpole, doyle, nonlinear
 
 
@@ -272,16 +276,19 @@ def test_ren_window_equals_the_reference(system, kind, ensemble):
     """A REN stepping through window buffers, in the nonlinear, the cart-pole (per-sample
     plants, with the filter W2) and Doyle's loop, equals the reference window (loss, every
     gradient array, final state) to 1e-12, and so do the paths fast.loss_and_grad takes
-    (the fused loop, the linear loop around a LoopWindow), with the last-window loss divisor
-    too."""
+    (the nonlinear example's loop, the linear loop around a LoopWindow, the fused loop),
+    with the last-window loss divisor too."""
     case = _ren_window_case(system, kind, ensemble)
     ref = cl.loss_and_grad(*case)
     got = _window_loss_and_grad(*case)
     _assert_window_equal(ref, got)
-    # fast.loss_and_grad: the fused loop for Doyle, the linear loop around a LoopWindow
-    # (fast.recurrent) for the cart-pole's per-sample plants, this window otherwise
-    taken = {"nonlinear": lambda: got, "cartpole": lambda: recurrent.loss_and_grad(*case),
-             "doyle": lambda: fused.loss_and_grad(*case)}[system]()
+    # fast.loss_and_grad: the nonlinear example's own loop, the linear loop around a
+    # LoopWindow (fast.recurrent) for the cart-pole's per-sample plants, the fused loop
+    # for Doyle (which the linear loop supports too; the fused loop comes first)
+    paths = {"nonlinear": fnl, "cartpole": recurrent, "doyle": fused}
+    assert fnl.supports(*case[:3]) == (system == "nonlinear")
+    assert fused.supports(*case[:3]) == (system == "doyle")
+    taken = paths[system].loss_and_grad(*case)
     _assert_window_equal(ref, taken)
     dispatched = fast.loss_and_grad(*case)
     for (_, a), (_, b) in zip(tree.leaves(dispatched[1]), tree.leaves(taken[1])):
@@ -298,15 +305,35 @@ def test_ren_window_other_activations_and_horizons(activation):
         case = _ren_window_case("nonlinear", "contracting", 2, activation=activation,
                                 horizon=horizon, batch=3)
         _assert_window_equal(cl.loss_and_grad(*case), _window_loss_and_grad(*case))
+        _assert_window_equal(cl.loss_and_grad(*case), fnl.loss_and_grad(*case))
+        case = _ren_window_case("nonlinear", "lipschitz", None, activation=activation,
+                                horizon=horizon, batch=3)
+        _assert_window_equal(cl.loss_and_grad(*case), fnl.loss_and_grad(*case))
         for ensemble in (None, 2):                          # the LoopWindow of fast.recurrent
             case = _ren_window_case("cartpole", "lipschitz", ensemble, activation=activation,
                                     horizon=horizon, batch=3)
             _assert_window_equal(cl.loss_and_grad(*case), recurrent.loss_and_grad(*case))
 
 
+def test_nonlinear_loop_refuses_what_the_reference_refuses():
+    """The nonlinear example's loop checks its inputs as the reference does: the state's
+    shapes, finite noise of the loop's shapes."""
+    task, policy, theta, s0, W, V = _ren_window_case("nonlinear", "contracting", 2)
+    bad_state = dataclasses.replace(s0, x=s0.x[:, :2])
+    for call in (cl.loss_and_grad, fnl.loss_and_grad):
+        with pytest.raises(ValueError, match="state0.x must be an ndarray of shape"):
+            call(task, policy, theta, bad_state, W, V)
+        W_nan = W.copy()
+        W_nan[3, 1, 0, 2] = np.nan
+        with pytest.raises(ValueError, match="W has non-finite entries"):
+            call(task, policy, theta, s0, W_nan, V)
+        with pytest.raises(ValueError, match="V must have shape"):
+            call(task, policy, theta, s0, W, V[:, :1])
+
+
 def test_ren_window_gradient_central_differences():
     """The window's gradient itself against central differences of its loss."""
-    for system in ("nonlinear", "cartpole"):                # RENWindow, LoopWindow
+    for system in ("nonlinear", "cartpole"):                # fast.nonlinear, LoopWindow
         task, policy, theta, s0, W, V = _ren_window_case(system, "lipschitz", None,
                                                          horizon=6, batch=3)
         _, grad, _ = fast.loss_and_grad(task, policy, theta, s0, W, V)

@@ -9,8 +9,9 @@ test suite call it).
 name                        what it is
 =========================== ===========================================================
 :func:`loss_and_grad`       :func:`youla_ref.loop.loss_and_grad`, through the fused LTI
-                            loop (:mod:`.fused`) or the LSTM / MLP window buffers
-                            (:mod:`.recurrent`) when one applies, else the generic loop
+                            loop (:mod:`.fused`), the LSTM / MLP window buffers
+                            (:mod:`.recurrent`) or the nonlinear example's loop
+                            (:mod:`.nonlinear`) when one applies, else the generic loop
                             with a REN in window buffers (:mod:`.window`)
 :func:`simulate`            :func:`youla_ref.loop.simulate`, the same way
 :func:`prepare`             :func:`youla_ref.models.prepare`, with a REN stepping through
@@ -33,13 +34,13 @@ from typing import Any
 import numpy as np
 
 from .. import loop, ren
-from . import equilibrium, fused, recurrent, window
+from . import equilibrium, fused, nonlinear, recurrent, window
 from .equilibrium import FastREN, prepare
 from .window import prepare_forward
 
 __all__ = ["prepare", "prepare_forward", "loss_and_grad", "simulate", "TRAINING", "FastREN", "configure",
            "blas_threads", "loaded_openblas",
-           "equilibrium", "fused", "recurrent", "window"]
+           "equilibrium", "fused", "nonlinear", "recurrent", "window"]
 
 
 def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop.LoopState,
@@ -47,13 +48,16 @@ def loss_and_grad(task: loop.Task, policy: loop.Policy, theta: Any, state0: loop
                   Eta: np.ndarray | None = None):
     """:func:`youla_ref.loop.loss_and_grad` (same arguments and results), through the
     fused LTI loop when :func:`fused.supports` the task, policy and parameters, through
-    the LSTM / MLP window buffers when :func:`recurrent.supports` them (in both cases
-    only without a known input ``Eta``), with a REN as a :class:`window.RENWindow` in the
-    generic loop otherwise; other models take the reference path itself."""
+    the LSTM / MLP / REN window buffers of a linear loop when :func:`recurrent.supports`
+    them, through the nonlinear example's own loop when :func:`nonlinear.supports` them
+    (each only without a known input ``Eta``), with a REN as a :class:`window.RENWindow`
+    in the generic loop otherwise; other models take the reference path itself."""
     if Eta is None and fused.supports(task, policy, theta):
         return fused.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     if Eta is None and recurrent.supports(task, policy, theta):
         return recurrent.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
+    if Eta is None and nonlinear.supports(task, policy, theta):
+        return nonlinear.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor)
     if isinstance(theta, ren.DirectREN) and isinstance(W, np.ndarray) and W.ndim >= 3:
         horizon, batch = W.shape[0], W.shape[-1]
         return loop.loss_and_grad(task, policy, theta, state0, W, V, loss_divisor, Eta=Eta,

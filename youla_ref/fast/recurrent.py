@@ -49,7 +49,8 @@ from .. import blocks, loop, lstm, mlp, models, ren, tree
 from .window import LoopWindow, buffers
 from ..arrays import T
 
-__all__ = ["supports", "Port", "port", "LSTMWindow", "MLPWindow", "loss_and_grad"]
+__all__ = ["supports", "Port", "port", "LSTMWindow", "MLPWindow", "loss_and_grad", "columns",
+           "per_model", "check_inputs"]
 
 
 def supports(task: Any, policy: Any, theta: Any) -> bool:
@@ -395,18 +396,16 @@ class MLPWindow:
 # The window loss and its gradient
 # ---------------------------------------------------------------------------------
 
-def _check(task, policy, theta, port_: Port, state0, W, V) -> None:
-    """The reference's entry checks: valid parameters, a finite state0 of the loop's
-    shapes, finite noise."""
+def check_inputs(task, theta, rows: dict, state0, W, V) -> None:
+    """The reference's entry checks: valid parameters, a finite state0 whose fields have
+    ``rows`` rows (q: the model's state) with the models' lead axes, finite noise."""
     models.validate(theta)
     if not isinstance(state0, loop.LoopState):
         raise TypeError(f"state0 must be a loop.LoopState (from loop.initial_state), got "
                         f"{type(state0).__name__}")
     lead = theta.lead
     B = state0.x.shape[-1] if isinstance(state0.x, np.ndarray) else None
-    rows = {k: s.stop - s.start for k, s in port_.parts.items()}
-    rows["q"] = models.sizes(theta)[1]
-    for field, n in rows.items():
+    for field, n in {**rows, "q": models.sizes(theta)[1]}.items():
         a = getattr(state0, field)
         if not isinstance(a, np.ndarray) or a.shape != lead + (n, B):
             raise ValueError(f"state0.{field} must be an ndarray of shape "
@@ -415,15 +414,15 @@ def _check(task, policy, theta, port_: Port, state0, W, V) -> None:
     loop.check_noise(task, state0, W, V)
 
 
-def _columns(A: np.ndarray) -> np.ndarray:
+def columns(A: np.ndarray) -> np.ndarray:
     """(..., L, n, B) -> (..., n, L B): the models of the ensemble side by side, column
     l B + b for model l, batch column b (the loop's matrices are shared by the models)."""
     moved = np.swapaxes(A, -3, -2)
     return moved.reshape(moved.shape[:-2] + (moved.shape[-2] * moved.shape[-1],))
 
 
-def _per_model(A: np.ndarray, L: int) -> np.ndarray:
-    """(n, L B) -> (L, n, B), a view: the inverse of :func:`_columns`."""
+def per_model(A: np.ndarray, L: int) -> np.ndarray:
+    """(n, L B) -> (L, n, B), a view: the inverse of :func:`columns`."""
     return np.swapaxes(A.reshape(A.shape[0], L, A.shape[1] // L), 0, 1)
 
 
@@ -438,7 +437,7 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
         theta, prep_cache = ren.direct_to_explicit(theta)             # once per window
     n_in, _, n_out = models.sizes(theta)
     pt = port(task, policy, n_out)
-    _check(task, policy, theta, pt, state0, W, V)
+    check_inputs(task, theta, {k: s.stop - s.start for k, s in pt.parts.items()}, state0, W, V)
     fields = ("x", "xhat", "s2", "q", "s1")
     single = theta.lead == ()
     if single:                                    # one model: an ensemble of one
@@ -453,19 +452,19 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
     model_window = kind(theta1, state0.q, horizon)
     nz, xs = pt.Ez.shape[0], pt.parts["x"]
     # the loop signals, models side by side: Zo[t] = [z_t; out_t] (nz + n_out, L B)
-    nu_all = _columns(np.concatenate([W, V], axis=-2))                 # (T, nw + ny, L B)
+    nu_all = columns(np.concatenate([W, V], axis=-2))                 # (T, nw + ny, L B)
     Nr, Nz, Nu = pt.Fr @ nu_all, pt.Fz @ nu_all, pt.Fu @ nu_all        # whole window
     A_cols = None if pt.A_cols is None else np.tile(pt.A_cols, (1, 1, L))
     EG = np.concatenate([pt.Ez, pt.Gz], axis=1)                         # z+ = EG [z; out]
     Zo = np.empty((horizon + 1, nz + n_out, L * B))
-    Zo[0, :nz] = _columns(np.concatenate([getattr(state0, k) for k in
+    Zo[0, :nz] = columns(np.concatenate([getattr(state0, k) for k in
                                           ("x", "xhat", "s2", "s1")], axis=-2))
     r, x_next = np.empty((n_in, L * B)), np.empty((xs.stop - xs.start, L * B))
     for t in range(horizon):
         np.matmul(pt.Er, Zo[t, :nz], out=r)
         np.add(r, Nr[t], out=r)
-        np.copyto(model_window.input(t), _per_model(r, L))
-        model_window.step(t, _per_model(Zo[t, nz:], L))
+        np.copyto(model_window.input(t), per_model(r, L))
+        model_window.step(t, per_model(Zo[t, nz:], L))
         z_next = Zo[t + 1, :nz]
         np.matmul(EG, Zo[t], out=z_next)
         np.add(z_next, Nz[t], out=z_next)
@@ -493,8 +492,8 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
         lam = LR[:nz]                                                  # 0 at T: detached
         np.matmul(GzT, lam, out=out_bar)
         np.add(out_bar, Out_d_bar[t], out=out_bar)
-        r_bar = model_window.step_vjp(t, _per_model(out_bar, L))
-        np.copyto(_per_model(LR[nz:], L), r_bar)
+        r_bar = model_window.step_vjp(t, per_model(out_bar, L))
+        np.copyto(per_model(LR[nz:], L), r_bar)
         lam_prev = LR_prev[:nz]
         np.matmul(M, LR, out=lam_prev)
         if A_cols is not None:
@@ -504,7 +503,7 @@ def loss_and_grad(task: Any, policy: Any, theta: Any, state0: loop.LoopState,
         LR, LR_prev = LR_prev, LR
     theta_bar = model_window.params_vjp()
     state_T = loop.LoopState(q=model_window.state(horizon), **{
-        k: np.ascontiguousarray(_per_model(Zo[horizon, s], L)) for k, s in pt.parts.items()})
+        k: np.ascontiguousarray(per_model(Zo[horizon, s], L)) for k, s in pt.parts.items()})
     if single:
         theta_bar = tree.tree_map(lambda a: np.ascontiguousarray(a[0]), theta_bar)
         loss = loss[0]

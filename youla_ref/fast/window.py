@@ -199,8 +199,8 @@ class LoopWindow(RENWindow):
     :mod:`youla_ref.fast.recurrent`, beside its LSTM and MLP windows): the REN's state
     stays in the buffers. :meth:`input` is the slot of u_t, :meth:`step` writes x_{t+1}
     into the slot of step t + 1 and y_t into ``out``, :meth:`step_vjp` returns u_bar_t and
-    carries x's cotangent inside, :meth:`state` is a copy of x_t. ``e`` has one ensemble
-    axis (L, a single model as L = 1); q0 (L, nx, B)."""
+    carries x's cotangent inside, :meth:`state` is a copy of x_t. ``e`` is one model or
+    has one ensemble axis (L); q0 (*lead, nx, B)."""
 
     def __init__(self, e: ren.ExplicitREN, q0: np.ndarray, horizon: int):
         super().__init__(e, horizon, q0.shape[-1])
@@ -214,11 +214,11 @@ class LoopWindow(RENWindow):
         np.copyto(self.Z[..., :nx, 0, :], q0)
 
     def input(self, t: int) -> np.ndarray:
-        """The slot of u_t (L, nu, B)."""
+        """The slot of u_t (*lead, nu, B)."""
         return self.Z[..., self.nx:self.nx + self.nu, t, :]
 
     def step(self, t: int, out: np.ndarray) -> None:
-        """Step t: the neurons, x_{t+1} into its slot, y_t into ``out`` (L, ny, B)."""
+        """Step t: the neurons, x_{t+1} into its slot, y_t into ``out`` (*lead, ny, B)."""
         nx, k = self.nx, self.nx + self.nu + 1
         z, work = self.Z[..., t, :], self.work
         np.matmul(self.K_v, z[..., :k, :], out=work.w)
@@ -229,7 +229,7 @@ class LoopWindow(RENWindow):
         np.matmul(self.K_y, z, out=out)
 
     def state(self, t: int) -> np.ndarray:
-        """x_t (L, nx, B), a copy."""
+        """x_t (*lead, nx, B), a copy."""
         return np.array(self.Z[..., :self.nx, t, :] if t < self.horizon else self.x_T)
 
     def step_vjp(self, t: int, out_bar: np.ndarray) -> np.ndarray:
