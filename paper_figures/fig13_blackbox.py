@@ -144,8 +144,11 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     foot.axis("off")
     handles, labels = axes[1].get_legend_handles_labels()
     foot.legend(handles, labels, loc="upper center", ncol=4, frameon=False)
-    foot.text(0.5, 0.0, f"Fig. 13, {NOTICE}.", ha="center", va="bottom", fontsize="small",
-              style="italic", transform=foot.transAxes)
+    screen = cfg["bb_screen_epochs"]
+    protocol = ("" if screen is None else f"\nEvery rate trained to epoch {screen} (its thin lines "
+                f"end there); the best rate per model trained on to {cfg['epochs']}.")
+    foot.text(0.5, 0.0, f"Fig. 13, {NOTICE}.{protocol}", ha="center", va="bottom",
+              fontsize="small", style="italic", transform=foot.transAxes)
     assert LQG_LABEL in labels
     return save_figure(fig, out_dir, NAME, description=description(cfg))
 

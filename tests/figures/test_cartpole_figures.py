@@ -194,6 +194,8 @@ def test_fig13_reduced_protocol_continues_only_the_chosen_rates(monkeypatch, tmp
             states[rate] = cartpole_runs.trained("quick", key, tmp_path, _silent)[1]
         assert fig13_blackbox.screening_choice(states, screen=2) == chosen
     assert "reduced protocol" in fig13_blackbox.description(results["config"])
+    drawn = fig13_blackbox.plot(results, tmp_path / "figs")          # runs of both lengths
+    assert [p.suffix for p in drawn] == [".pdf", ".png"]
 
 
 @pytest.mark.parametrize("module", [fig10_cartpole, fig11_trajectories, fig12_ablation,
