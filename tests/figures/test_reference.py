@@ -147,6 +147,13 @@ def test_committed_run_summary_loads_and_its_model_reproduces_its_test_cost(path
         _assert_summary_reproduced(summary)
 
 
+def test_reference_folder_ships_results_and_run_summaries():
+    """The committed copies and summaries are in the checkout (a fresh clone included: the
+    parametrized tests above would otherwise be skipped without a word)."""
+    assert COMMITTED, "no paper_figures/reference/results/*_paper.npz in this checkout"
+    assert SUMMARIES, "no paper_figures/reference/runs/paper_*.npz in this checkout"
+
+
 def test_reference_folder_is_within_its_budget():
     files = [p for d in ("runs", "results") for p in (REFERENCE / d).glob("*") if p.is_file()]
     total = sum(p.stat().st_size for p in files)
