@@ -9,21 +9,23 @@ l B + b, :func:`.recurrent.columns`) and the REN as a
 :class:`youla_ref.fast.window.LoopWindow`:
 
 * the plant state and the observer state are one buffer ``S`` (T + 1, 2, 3, L B), so
-  that the vector field f of eq. (37), which the observer copies noise-free, is
-  evaluated for both at once (``S[t, 0]`` = x_t, ``S[t, 1]`` = xhat_t); the observer's
-  correction L (y - C xhat) = (ytilde2 - ytilde1) e3 reuses the innovation ytilde that
-  the REN reads;
-* the economic cost (39) and its cotangent are evaluated for the whole window at once
-  after the forward loop;
-* the adjoint is the same recursion transposed: the two copies of f's Jacobian
-  transposed at once, then the observer's correction, the base controller, the REN's
-  step adjoint and the measurement.
+  that the vector field f of eq. (37), which the observer copies noise-free, is one
+  call of the example's own :func:`~youla_ref.systems.nonlinear.f` for both at once
+  (``S[t, 0]`` = x_t, ``S[t, 1]`` = xhat_t), and its adjoint one call of ``f_vjp``; the
+  observer's correction L (y - C xhat) = (ytilde2 - ytilde1) e3 reuses the innovation
+  ytilde that the REN reads;
+* the stage cost and its cotangent are the task's own ``stage`` and ``stage_vjp``,
+  called once for the whole window (time as a leading axis) after the forward loop;
+* the adjoint is the same recursion transposed: f for both copies, then the observer's
+  correction, the base controller, the REN's step adjoint and the measurement.
 
-About 20 NumPy calls per step forward and 30 backward besides the REN. Measured with
+About 35 NumPy calls per step forward and 45 backward besides the REN (f and its
+adjoint written out in place here instead measured 1.5-1.8% faster: not worth a second
+copy of them). Measured with
 ``python benchmarks/compare_trees.py`` (2-core Intel Xeon @ 2.00GHz, T = 200, batch 32),
 a one-seed window takes 0.55-0.84x the time of the generic loop with a
-:class:`~youla_ref.fast.window.RENWindow` and a 10-seed window 0.99-1.01x (bound by the
-REN itself), about 1.28x and 1.25x the REN's floor (``benchmarks/bench_rollout.py``).
+:class:`~youla_ref.fast.window.RENWindow` and a 10-seed window 0.83-1.01x (bound by the
+REN itself), 1.27-1.37x and 1.17-1.27x the REN's floor (``benchmarks/bench_rollout.py``).
 Equal to the reference to rounding (``tests/unit/test_fast.py``: loss, every gradient array and the
 final state, 1e-12, one model and an ensemble); :func:`youla_ref.fast.loss_and_grad`
 takes this path whenever :func:`supports` says so.
@@ -56,37 +58,6 @@ def supports(task: Any, policy: Any, theta: Any) -> bool:
             and task.plant.dt == task.observer.dt)
 
 
-def _field(S: np.ndarray, u: np.ndarray, F: np.ndarray, tmp: np.ndarray) -> None:
-    """F = f(S, u) of eq. (37) for both copies, S and F (2, 3, n), u (1, n), tmp (2, n):
-    [-x1 + x3;  x1^2 - x2 - 2 x1 x3 + x3;  -x2 + u] (the reference's order of operations)."""
-    x1, x2, x3 = S[:, 0], S[:, 1], S[:, 2]
-    np.subtract(x3, x1, out=F[:, 0])
-    f1 = F[:, 1]
-    np.multiply(x1, x1, out=f1)
-    np.subtract(f1, x2, out=f1)
-    np.multiply(x1, 2.0, out=tmp)
-    np.multiply(tmp, x3, out=tmp)
-    np.subtract(f1, tmp, out=f1)
-    np.add(f1, x3, out=f1)
-    np.subtract(u, x2, out=F[:, 2])
-
-
-def _field_vjp(J1: np.ndarray, J3: np.ndarray, D: np.ndarray, out: np.ndarray,
-               tmp: np.ndarray) -> None:
-    """out += (df/dx)^T D for both copies (f_vjp of the reference), D and out (2, 3, n),
-    tmp (2, n), with the Jacobian's entries J1 = 2 x1 - 2 x3 and J3 = 1 - 2 x1 (2, n):
-    with a = D, [-a1 + J1 a2;  -a2 - a3;  a1 + J3 a2]."""
-    a1, a2, a3 = D[:, 0], D[:, 1], D[:, 2]
-    np.multiply(J1, a2, out=tmp)
-    np.subtract(tmp, a1, out=tmp)
-    np.add(out[:, 0], tmp, out=out[:, 0])
-    np.add(a2, a3, out=tmp)
-    np.subtract(out[:, 1], tmp, out=out[:, 1])
-    np.multiply(J3, a2, out=tmp)
-    np.add(tmp, a1, out=tmp)
-    np.add(out[:, 2], tmp, out=out[:, 2])
-
-
 def loss_and_grad(task: Any, policy: Any, theta: ren.DirectREN, state0: loop.LoopState,
                   W: np.ndarray, V: np.ndarray, loss_divisor: int | None = None):
     """:func:`youla_ref.loop.loss_and_grad` (same contract and results to rounding) for
@@ -114,7 +85,7 @@ def loss_and_grad(task: Any, policy: Any, theta: ren.DirectREN, state0: loop.Loo
     U = np.empty((horizon, 1, n))
     y, yt, ut = np.empty((2, n)), np.empty((2, n)), np.empty((1, n))
     yt_models, ut_models = models_of(yt), models_of(ut)
-    F, tmp, corr, kx = np.empty((2, 3, n)), np.empty((2, n)), np.empty(n), np.empty((1, n))
+    corr, kx = np.empty(n), np.empty((1, n))
     for t in range(horizon):
         s, u = S[t], U[t]
         np.add(s[0, 1:], Vc[t], out=y)                             # 1 y = C x + v
@@ -126,26 +97,18 @@ def loss_and_grad(task: Any, policy: Any, theta: ren.DirectREN, state0: loop.Loo
             np.matmul(Kx, s[1], out=kx)
             np.add(u, kx, out=u)
         np.add(u, ut, out=u)
-        _field(s, u, F, tmp)                                       # f(x, u), f(xhat, u)
+        F, _ = nl.f(s, u)                                          # f(x, u), f(xhat, u)
         np.subtract(yt[1], yt[0], out=corr)                        # L (y - C xhat), row 3
         np.add(F[1, 2], corr, out=F[1, 2])
         np.multiply(F, dt, out=F)
         nxt = S[t + 1]
         np.add(s, F, out=nxt)                                      # 7, 9 Euler steps
         np.add(nxt[0], Wc[t], out=nxt[0])                          #   plant noise
-    # the economic cost (39) of the whole window, and its cotangent
-    c = task.cost
-    abs_u = np.abs(U)                                              # (T, 1, n)
-    excess = abs_u - c.u_max
-    G = np.sum(abs_u + c.weight * np.maximum(excess, 0.0), axis=-2)   # (T, n)
+    # the stage cost of the whole window (time is a leading axis), and its cotangent
+    G, cost_cache = task.cost.stage(S[:horizon, 0], U)            # (T, n)
     divisor = horizon if loss_divisor is None else loss_divisor
     loss = G.reshape(horizon, L, B).sum(axis=0).mean(axis=-1) / divisor
-    gbar = 1.0 / (divisor * B)
-    U_bar = gbar * np.sign(U) * (1.0 + c.weight * (excess > 0.0))  # direct terms of u_t
-    # f's Jacobian entries of the whole window, both copies: 2 x1 - 2 x3, 1 - 2 x1
-    X1, X3 = S[:horizon, :, 0], S[:horizon, :, 2]                 # (T, 2, n)
-    J1 = 2.0 * X1 - 2.0 * X3
-    J3 = 1.0 - 2.0 * X1
+    _, U_bar = task.cost.stage_vjp(np.full(G.shape, 1.0 / (divisor * B)), cost_cache)
     # the reverse loop: Lam = [x_bar; xhat_bar] of step t + 1, then of step t
     Lam, Lam_prev = np.zeros((2, 3, n)), np.empty((2, 3, n))
     D = np.empty((2, 3, n))
@@ -153,11 +116,10 @@ def loss_and_grad(task: Any, policy: Any, theta: ren.DirectREN, state0: loop.Loo
     u_models, y_models, d3_models = models_of(u_bar), models_of(y_bar), models_of(D[1, 2:3])
     for t in reversed(range(horizon)):
         np.multiply(Lam, dt, out=D)                                # dt [x_bar; xhat_bar]+
-        np.copyto(Lam_prev, Lam)                                   # the identity of Euler
-        _field_vjp(J1[t], J3[t], D, Lam_prev, tmp)                 # 9, 7 through f
-        d_hat3 = D[1, 2]                                           # dt xhat_bar+, row 3
-        np.add(U_bar[t], D[0, 2], out=u_bar)                       # 8, 9, 7 u's cotangent
-        np.add(u_bar, d_hat3, out=u_bar)
+        x_bar_f, u_bar_f = nl.f_vjp(D, nl.FieldCache(S[t, :, 0], S[t, :, 2]))
+        np.add(Lam, x_bar_f, out=Lam_prev)                         # 9, 7 Euler steps through f
+        np.add(U_bar[t], u_bar_f[0], out=u_bar)                    # 8, 9, 7 u's cotangent
+        np.add(u_bar, u_bar_f[1], out=u_bar)
         if use_kx:
             np.add(Lam_prev[1], KxT @ u_bar, out=Lam_prev[1])
         r_bar = window.step_vjp(t, u_models)                       # 4 through the REN (L, 2, B)
