@@ -116,17 +116,30 @@ def config(scale: str, key: str) -> train.TrainConfig:
 
 def task(scale: str) -> cl.Task:
     """The training plant: one evenly spaced mass per batch column."""
-    return cp.task(cp.masses(settings(scale)["batch"]))
+    return _task_of(settings(scale))
 
 
 def test_set(scale: str, horizon: int | None = None) -> train.TestSet:
     """The training-time test set (docs/experiments.md): test seed 1, the batch's masses."""
-    s = settings(scale)
+    return _test_set_of(settings(scale), horizon)
+
+
+test_set.__test__ = False
+
+
+def _task_of(s: dict) -> cl.Task:
+    return cp.task(cp.masses(s["batch"]))
+
+
+def _test_set_of(s: dict, horizon: int | None = None) -> train.TestSet:
     data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"] if horizon is None else horizon)
     return train.TestSet(data.x0, data.W, data.V)
 
 
-test_set.__test__ = False
+def _test_cost_of(s: dict, policy: cl.Policy, model: Any) -> float:
+    """Time-averaged test cost of one model on the training-time test set of settings ``s``."""
+    return train.test_cost(_task_of(s), policy, model, _test_set_of(s), None,
+                           prepare=fast.prepare_forward)
 
 
 def initial(scale: str, key: str) -> tuple[cl.Policy, Any, list[np.random.Generator]]:
@@ -168,7 +181,7 @@ def trained(scale: str, key: str, cache: Path | str | None = None,
         every=s["progress_seconds"], **fast.TRAINING,
         label=f"[cartpole {key}] ", nonfinite="skip" if arch in BLACK_BOX else "raise")
     if scale == "paper" and _saved_epoch(path) > epoch_before:
-        write_run_summary(scale, key, cache)
+        write_run_summary(scale, key, cache, run=(policy, state))
     return policy, state
 
 
@@ -425,7 +438,8 @@ ROLLED_OUT = MAIN_ARCHITECTURES   # the runs whose seed-2 model Figs 10b/c, 11 a
 
 
 def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
-                      dest: Path | str | None = None, trained_with: str | None = None) -> Path:
+                      dest: Path | str | None = None, trained_with: str | None = None,
+                      run: tuple[cl.Policy, train.TrainState] | None = None) -> Path:
     """A small summary of one saved run, to commit: ``<dest>/<scale>_<key>.npz`` (default
     :data:`REFERENCE_RUNS`, ``paper_figures/reference/runs/``).
 
@@ -437,7 +451,8 @@ def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
     model (:func:`seed_record`). ``config``: the run's settings, its key, scale, seeds,
     epochs done, the scale's settings and the code version that trained it (``trained_with``, default this
     checkout's, :func:`code_version`). The run file itself stays in the cache.
-    (About 46 kB for a 1600-epoch run, 380 kB more with a model.)"""
+    (About 46 kB for a 1600-epoch run, 380 kB more with a model.) ``run``: the (policy,
+    state) of the saved run when the caller has it (:func:`trained`), else it is loaded."""
     path = run_path(scale, key, cache)
     if not path.exists():
         raise FileNotFoundError(f"no saved run {path}: train it first "
@@ -454,7 +469,7 @@ def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
                               settings=settings(scale),
                               code_version=trained_with or code_version())}
     if parse_key(key)[0] in ROLLED_OUT and done == settings(scale)["epochs"]:
-        policy, state = trained(scale, key, cache, progress=None)
+        policy, state = run or trained(scale, key, cache, progress=None)
         out.update(seed_record(scale, policy, state))
     return save_results(Path(REFERENCE_RUNS if dest is None else dest) / f"{scale}_{key}.npz",
                         out, compressed=True)
@@ -466,6 +481,13 @@ def single_if_it_fits(a: np.ndarray) -> np.ndarray:
     finite = np.abs(a[np.isfinite(a)])
     fits = finite.size == 0 or finite.max() < np.finfo(np.float32).max
     return a.astype(np.float32) if fits else a
+
+
+def single_curves(results: dict) -> dict:
+    """A copy of a figure's results with its test-cost curves (``test_*``, not
+    ``test_epochs``) in single precision where they fit (:func:`single_if_it_fits`)."""
+    return {k: single_if_it_fits(v) if k.startswith("test_") and k != "test_epochs" else v
+            for k, v in results.items()}
 
 
 def read_run_summary(scale: str, key: str, source: Path | str | None = None) -> dict:
@@ -487,11 +509,10 @@ def seed_record(scale: str, policy: cl.Policy, state: train.TrainState) -> dict:
     trained model (the two differ at single-precision rounding)."""
     model = best_model(scale, state)
     flat = tree.flatten(model).astype(np.float32)
-    rounded = tree.unflatten(model, flat)
-    data, plant = test_set(scale), task(scale)
-    cost = lambda m: train.test_cost(plant, policy, m, data, None, prepare=fast.prepare_forward)
-    return {"theta_seed2": flat, "seed2_test_cost": cost(rounded),
-            "seed2_test_cost_trained": cost(model)}
+    s = settings(scale)
+    return {"theta_seed2": flat,
+            "seed2_test_cost": _test_cost_of(s, policy, tree.unflatten(model, flat)),
+            "seed2_test_cost_trained": _test_cost_of(s, policy, model)}
 
 
 def summary_model(summary: dict) -> tuple[cl.Policy, Any]:
@@ -508,11 +529,7 @@ def reproduce_seed(summary: dict) -> list[tuple]:
     """``[(label, recomputed, stored)]``: the test cost of the stored seed-2 model of a
     run summary, recomputed from its parameters on the test set of its settings."""
     cfg = summary["config"]
-    policy, theta = summary_model(summary)
-    s = cfg["settings"]
-    data = cp.test_set(TEST_SEED, s["batch"], s["test_horizon"])
-    J = train.test_cost(cp.task(cp.masses(s["batch"])), policy, theta,
-                        train.TestSet(data.x0, data.W, data.V), None, prepare=fast.prepare_forward)
+    J = _test_cost_of(cfg["settings"], *summary_model(summary))
     return [(f"{cfg['key']} seed {BEST_SEED}, test cost", np.atleast_1d(J),
              np.atleast_1d(summary["seed2_test_cost"]))]
 

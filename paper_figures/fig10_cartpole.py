@@ -91,10 +91,8 @@ def reference(results: dict) -> dict:
     """The committed copy of the paper-scale results: the (a) curves in single precision
     and the (b) running averages at every ``LONG_STRIDE``-th step. The seed-2 models they
     come from are in the run summaries (``cartpole_runs.write_run_summary``)."""
-    out = thinned(results, [k for k in results if k.startswith("long_")], LONG_STRIDE, "long")
-    for key in [k for k in results if k.startswith("test_") and k != "test_epochs"]:
-        out[key] = runs.single_if_it_fits(results[key])
-    return out
+    return thinned(runs.single_curves(results), [k for k in results if k.startswith("long_")],
+                   LONG_STRIDE, "long")
 
 
 def reference_lines(ax, J_base: float, J_opt: float) -> None:

@@ -83,9 +83,8 @@ def screening_choice(states: dict, screen: int | None) -> float:
 
 def reference(results: dict) -> dict:
     """The committed copy of the paper-scale results: every curve, in single precision
-    where its values fit (``cartpole_runs.single_if_it_fits``)."""
-    return {k: runs.single_if_it_fits(v) if k.startswith("test_") and k != "test_epochs" else v
-            for k, v in results.items()}
+    where its values fit (``cartpole_runs.single_curves``)."""
+    return runs.single_curves(results)
 
 
 def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:

@@ -6,8 +6,8 @@ The test folders mirror the package: ``unit/`` (the core, the speed layer
 the REN certificates as Hypothesis properties), ``figures/`` (figure and table scripts,
 tutorials) and ``bench/`` (benchmark smoke tests, marker ``bench``). The helpers they
 share stay here in ``tests/`` (``_models.py``, ``_profiles.py``, ``_theory.py``,
-``random_systems.py``); this file puts ``tests/`` on ``sys.path`` so that a test in any
-folder imports them by name (``import random_systems as rs``).
+``_cartpole.py``, ``random_systems.py``); this file puts ``tests/`` on ``sys.path`` so
+that a test in any folder imports them by name (``import random_systems as rs``).
 
 Hypothesis profiles (``HYPOTHESIS_PROFILE``, default "default"; see ``_profiles.py``):
 "default" is derandomized, so CI draws the same examples on every run; "thorough" is the

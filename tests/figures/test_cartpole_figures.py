@@ -12,10 +12,7 @@ from youla_ref import loop as cl
 from youla_ref import fast, train, tree
 from youla_ref.systems import cartpole as cp
 
-TINY = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
-            test_horizon=40, save_every=2, progress_seconds=1e9, bb_learning_rates=(1e-3,), bb_screen_epochs=None,
-            long_episodes=2, sweep_episodes=1, sweep_per_range=2, sweep_batch=2,
-            trajectory_episodes=1)
+from _cartpole import TINY_CARTPOLE as TINY
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _cartpole import TINY_CARTPOLE
 from paper_figures import (cartpole_runs, common, fig07_nonlinear, fig08_doyle, fig10_cartpole,
                            fig11_trajectories, fig12_ablation)
 
@@ -69,12 +70,6 @@ def test_fig7_reference_reproduces_seed_0s_final_test_cost(monkeypatch, tmp_path
 def test_from_reference_needs_the_paper_scale():
     with pytest.raises(ValueError, match="paper scale"):
         fig08_doyle.run("quick", from_reference=True)
-
-
-TINY_CARTPOLE = dict(seeds=(0, 2), epochs=4, batch=4, window=20, episode=40, test_every=2,
-                     test_horizon=40, save_every=2, progress_seconds=1e9,
-                     bb_learning_rates=(1e-3,), bb_screen_epochs=None, long_episodes=2, sweep_episodes=1,
-                     sweep_per_range=2, sweep_batch=2, trajectory_episodes=1)
 
 
 def test_cartpole_paper_scale_writes_summaries_and_copies_that_redraw(monkeypatch, tmp_path):
