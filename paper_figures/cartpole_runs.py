@@ -77,6 +77,7 @@ SETTINGS = {
 }
 BEST_SEED = 2          # the authors' "particular policies" (Fig 10b)
 TEST_SEED = 1
+BEST_OF_LAST = 5       # a black-box run's best seed: the lowest mean of its last 5 tests
 
 
 def settings(scale: str) -> dict:
@@ -193,9 +194,62 @@ def _saved_epoch(path: Path) -> int:
         return int(z["epoch"])
 
 
-def best_model(scale: str, state: train.TrainState) -> Any:
-    """The seed-2 model of an ensemble (the authors' "particular policies")."""
-    return train.select_seed(state.theta, list(settings(scale)["seeds"]).index(BEST_SEED))
+def rolled_out_seed(scale: str, key: str, state: train.TrainState) -> int:
+    """The seed id of the model the figures roll out of a run: seed 2 for the five
+    architectures (the authors' "particular policies"), the best run (:func:`best_run`)
+    for a black-box run (Fig 13's highlighted run, whose rollouts Fig 10b shows)."""
+    seeds = settings(scale)["seeds"]
+    if parse_key(key)[0] in BLACK_BOX:
+        return seeds[best_run(np.array(state.test_cost))[0]]
+    return BEST_SEED
+
+
+def rolled_out_model(scale: str, key: str, state: train.TrainState) -> Any:
+    """The parameters of that model (:func:`rolled_out_seed`), taken from the ensemble."""
+    seed = rolled_out_seed(scale, key, state)
+    return train.select_seed(state.theta, list(settings(scale)["seeds"]).index(seed))
+
+
+def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:
+    """(seed index, score) of the lowest mean of the last ``last`` tests (our choice, for
+    the black-box runs); non-finite tests count as +inf. ``curves`` is (n_tests, seeds)."""
+    curves = np.asarray(curves, dtype=np.float64)
+    tail = np.where(np.isfinite(curves[-last:]), curves[-last:], np.inf)
+    score = tail.mean(axis=0)
+    s = int(np.argmin(score))
+    return s, float(score[s])
+
+
+def screening_choice(states: dict, screen: int | None) -> float:
+    """The learning rate whose best seed has the lowest :func:`best_run` score over the
+    tests up to epoch ``screen`` (all tests when None). ``states``: {rate: TrainState}."""
+    scores = {}
+    for rate, state in states.items():
+        epochs, cost = np.array(state.test_epochs), np.array(state.test_cost)
+        upto = cost if screen is None else cost[epochs <= screen]
+        scores[rate] = best_run(upto)[1]
+    return min(scores, key=scores.get)
+
+
+def black_box_sweep(scale: str, cache: Path | str | None = None, architectures=BLACK_BOX,
+                    progress=print) -> tuple[dict, dict]:
+    """Fig 13's sweep, trained (or read) by the scale's protocol (``bb_screen_epochs``):
+    every learning rate to the screening epoch, then the best rate per model
+    (:func:`screening_choice`) on to the full run; without a screening epoch every rate
+    runs in full. Returns ({key: TrainState}, {architecture: chosen rate})."""
+    s = settings(scale)
+    screen = s["bb_screen_epochs"]
+    states, chosen = {}, {}
+    for arch in architectures:
+        if arch not in BLACK_BOX:
+            raise ValueError(f"not a black-box architecture: {arch!r} (expected one of {BLACK_BOX})")
+        by_rate = {lr: trained(scale, bb_key(arch, lr), cache, progress, until=screen)[1]
+                   for lr in s["bb_learning_rates"]}
+        rate = chosen[arch] = screening_choice(by_rate, screen)
+        if screen is not None:                                     # on to the full run
+            by_rate[rate] = trained(scale, bb_key(arch, rate), cache, progress)[1]
+        states.update({bb_key(arch, lr): state for lr, state in by_rate.items()})
+    return states, chosen
 
 
 # ---------------------------------------------------------------------------------
@@ -208,9 +262,10 @@ SWEEP_CONTROLLERS = ("base", "lti_lqg_nominal", "yr", "lr", "nf", "fr", "fl", "t
 
 def best_controller(scale: str, key: str, cache: Path | str | None = None,
                     progress=print) -> tuple[cl.Policy, Any]:
-    """(policy, prepared seed-2 model) of a trained run (training it first if needed)."""
+    """(policy, prepared model) of the model the figures roll out of a trained run
+    (:func:`rolled_out_seed`; training it first if needed)."""
     policy, state = trained(scale, key, cache, progress)
-    return policy, fast.prepare_forward(best_model(scale, state))[0]
+    return policy, fast.prepare_forward(rolled_out_model(scale, key, state))[0]
 
 
 def test_curves(scale: str, keys, cache: Path | str | None = None, progress=print) -> dict:
@@ -434,7 +489,9 @@ def code_version() -> str:
         return f"youla-ref {youla_ref.__version__}"
 
 
-ROLLED_OUT = MAIN_ARCHITECTURES   # the runs whose seed-2 model Figs 10b/c, 11 and 12b roll out
+# the runs whose model a figure rolls out when finished: the seed-2 models of the five
+# architectures (Figs 10b/c, 11 and 12b) and the best black-box LSTM (Fig 10b)
+ROLLED_OUT = MAIN_ARCHITECTURES + ("bb_lstm",)
 
 
 def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
@@ -447,8 +504,8 @@ def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
     seeds), the curves, in single precision where their values fit (black-box runs reach
     1e128: :func:`single_if_it_fits`); ``final_test_cost`` (seeds,), the last test,
     in double precision; ``skipped`` (n, 2), the (epoch, seed) updates skipped as
-    non-finite. For a run the figures roll out (:data:`ROLLED_OUT`) also the seed-2
-    model (:func:`seed_record`). ``config``: the run's settings, its key, scale, seeds,
+    non-finite. For a finished run the figures roll out (:data:`ROLLED_OUT`) also that
+    model (:func:`model_record`). ``config``: the run's settings, its key, scale, seeds,
     epochs done, the scale's settings and the code version that trained it (``trained_with``, default this
     checkout's, :func:`code_version`). The run file itself stays in the cache.
     (About 46 kB for a 1600-epoch run, 380 kB more with a model.) ``run``: the (policy,
@@ -470,7 +527,7 @@ def write_run_summary(scale: str, key: str, cache: Path | str | None = None,
                               code_version=trained_with or code_version())}
     if parse_key(key)[0] in ROLLED_OUT and done == settings(scale)["epochs"]:
         policy, state = run or trained(scale, key, cache, progress=None)
-        out.update(seed_record(scale, policy, state))
+        out.update(model_record(scale, key, policy, state))
     return save_results(Path(REFERENCE_RUNS if dest is None else dest) / f"{scale}_{key}.npz",
                         out, compressed=True)
 
@@ -498,40 +555,43 @@ def read_run_summary(scale: str, key: str, source: Path | str | None = None) -> 
                                f"--scale {scale} {key})")
 
 
-def seed_record(scale: str, policy: cl.Policy, state: train.TrainState) -> dict:
-    """The seed-2 model of a finished run, as the summary keeps it.
+def model_record(scale: str, key: str, policy: cl.Policy, state: train.TrainState) -> dict:
+    """The model the figures roll out of a finished run (:func:`rolled_out_seed`), as
+    the summary keeps it.
 
-    ``theta_seed2``: its direct parameters (:func:`youla_ref.tree.flatten` order) rounded
-    to single precision, half the size. A rounded direct parameter is still a direct
-    parameter, so the rounded model keeps the certificate of its class (contracting,
-    γ-Lipschitz). ``seed2_test_cost``: the time-averaged test cost of the rounded model,
-    which :func:`reproduce_seed` recomputes; ``seed2_test_cost_trained``: that of the
-    trained model (the two differ at single-precision rounding)."""
-    model = best_model(scale, state)
+    ``model_seed``: its seed id. ``model_theta``: its direct parameters
+    (:func:`youla_ref.tree.flatten` order) rounded to single precision, half the size. A
+    rounded direct parameter is still a direct parameter, so the rounded model keeps the
+    certificate of its class (contracting, γ-Lipschitz). ``model_test_cost``: the
+    time-averaged test cost of the rounded model, which :func:`reproduce_seed`
+    recomputes; ``model_test_cost_trained``: that of the trained model (the two differ
+    at single-precision rounding)."""
+    model = rolled_out_model(scale, key, state)
     flat = tree.flatten(model).astype(np.float32)
     s = settings(scale)
-    return {"theta_seed2": flat,
-            "seed2_test_cost": _test_cost_of(s, policy, tree.unflatten(model, flat)),
-            "seed2_test_cost_trained": _test_cost_of(s, policy, model)}
+    return {"model_seed": np.array(rolled_out_seed(scale, key, state)),
+            "model_theta": flat,
+            "model_test_cost": _test_cost_of(s, policy, tree.unflatten(model, flat)),
+            "model_test_cost_trained": _test_cost_of(s, policy, model)}
 
 
 def summary_model(summary: dict) -> tuple[cl.Policy, Any]:
-    """(policy, parameters) of the seed-2 model a run summary stores (:func:`seed_record`)."""
-    if "theta_seed2" not in summary:
+    """(policy, parameters) of the model a run summary stores (:func:`model_record`)."""
+    if "model_theta" not in summary:
         raise ValueError(f"the summary of {summary['config']['key']!r} stores no model: only a "
                          f"finished run of {ROLLED_OUT} does")
     policy, like = cp.architecture(parse_key(summary["config"]["key"])[0],
                                    np.random.default_rng(0))             # the tree's shape
-    return policy, tree.unflatten(like, summary["theta_seed2"])
+    return policy, tree.unflatten(like, summary["model_theta"])
 
 
 def reproduce_seed(summary: dict) -> list[tuple]:
-    """``[(label, recomputed, stored)]``: the test cost of the stored seed-2 model of a
-    run summary, recomputed from its parameters on the test set of its settings."""
+    """``[(label, recomputed, stored)]``: the test cost of the model a run summary
+    stores, recomputed from its parameters on the test set of its settings."""
     cfg = summary["config"]
     J = _test_cost_of(cfg["settings"], *summary_model(summary))
-    return [(f"{cfg['key']} seed {BEST_SEED}, test cost", np.atleast_1d(J),
-             np.atleast_1d(summary["seed2_test_cost"]))]
+    return [(f"{cfg['key']} seed {int(summary['model_seed'])}, test cost", np.atleast_1d(J),
+             np.atleast_1d(summary["model_test_cost"]))]
 
 
 def print_summary(rows: list[dict], print_line=print) -> None:

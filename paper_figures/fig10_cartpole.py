@@ -3,10 +3,11 @@
 (a) Test cost during training (min-max band over seeds and mean) of Youla-γREN and
 Residual-LSTM, with the base controller and the time-varying LQG with known mass
 (dashed). (b) Running time-average of the test cost of the seed-2 models over 12
-training horizons. (c) Long-horizon (8 training horizons) test cost against the pole
-mass for Youla-γREN, Residual-LSTM and the four reference controllers
-(``cartpole.REFERENCES``; the six that the figure plots; the sweep of
-docs/experiments.md also lists the three ablations, which no figure shows), all
+training horizons, and of Fig 13's best black-box LSTM (the paper's Fig 13 caption
+shows its rollouts here; the authors' code draws none). (c) Long-horizon (8 training
+horizons) test cost against the pole mass for Youla-γREN, Residual-LSTM and the four
+reference controllers (``cartpole.REFERENCES``; the six that the figure plots; the sweep
+of docs/experiments.md also lists the three ablations, which no figure shows), all
 masses batched (in blocks of whole masses). (a) and (b) have log cost axes (ours; on the
 paper's linear axes the LQG line lies on the axis), and one legend serves all panels.
 
@@ -41,6 +42,7 @@ SWEEP_STYLE = {     # panel (c): the six plotted controllers; (a) and (b) use th
     "lti_lqg_nominal": dict(color=C["lti_lqg_nominal"], linestyle=REFERENCE_LINESTYLE,
                             label="LTI LQG (nominal $m_p$)"),
 }
+BLACK_BOX_STYLE = dict(color=C["black_box"], label="best black-box LSTM")   # (b) only
 Y_TOP_C = 10 ** 4.5
 # the labelled masses of (c), the range ends 0.14 and 0.35 kg included; the vertical
 # grid lines are these ticks (the logit axis spaces them unevenly, stretching both ends)
@@ -53,7 +55,14 @@ def compute(scale: str, cache: Path) -> dict:
     s = runs.settings(scale)
     curves = runs.test_curves(scale, ("yr", "fl"), cache)
     refs = runs.test_references(scale)
-    long = runs.long_rollouts(scale, ("yr", "fl"), cache)
+    # the best black-box LSTM of Fig 13's sweep (the paper's Fig 13 caption: its rollouts are
+    # in Fig 10b), trained by Fig 13's protocol if it is missing
+    states, chosen = runs.black_box_sweep(scale, cache, architectures=("bb_lstm",))
+    bb = runs.bb_key("bb_lstm", chosen["bb_lstm"])
+    long = runs.long_rollouts(scale, ("yr", "fl", bb), cache)
+    long["bb_lstm"] = long.pop(bb)
+    bb_cost = np.array(states[bb].test_cost)[-1]
+    bb_seed = runs.rolled_out_seed(scale, bb, states[bb])
     # the six plotted controllers; docs/experiments.md lists three more (lr, nf, fr),
     # not plotted
     sweep = runs.mass_sweep(scale, tuple(SWEEP_STYLE), cache=cache)
@@ -64,7 +73,10 @@ def compute(scale: str, cache: Path) -> dict:
         **{f"sweep_{k}": v for k, v in sweep.items()},
         "wall_seconds": np.array(time.perf_counter() - t0),
         "config": dict(scale=scale, **{k: v for k, v in s.items()},
-                       controllers=list(SWEEP_STYLE)),
+                       controllers=list(SWEEP_STYLE),
+                       black_box=dict(key=bb, learning_rate=chosen["bb_lstm"], seed=bb_seed,
+                                      final_test_cost=float(bb_cost[list(s["seeds"]).index(bb_seed)]),
+                                      below_base=int((bb_cost < refs["J_base"]).sum()))),
     }
 
 
@@ -142,6 +154,9 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     for key in ("yr", "fl", "base", "tv_lqg"):
         ax_b.plot(long_axis(results), results[f"long_{key}"], linewidth=units(2),
                   **SWEEP_STYLE[key])
+    # the best black-box LSTM (unstable costs leave the axis at the top)
+    ax_b.plot(long_axis(results), clipped(results["long_bb_lstm"], ylim[1]),
+              linewidth=units(2), **BLACK_BOX_STYLE)
     ax_b.set_xlim(0, n_h)
     ax_b.set_yscale("log")
     ax_b.set_ylim(*ylim)
@@ -169,7 +184,11 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     ax_c.yaxis.set_minor_locator(plt.NullLocator())
     # one legend for all three panels: (a) and (b) draw the first four entries
     handles, labels = ax_c.get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), frameon=False)
+    extra = ax_b.get_legend_handles_labels()
+    handles.append(extra[0][-1])
+    labels.append(extra[1][-1])
+    fig.legend(handles, labels, loc="outside lower center", ncol=(len(labels) + 1) // 2,
+               frameon=False)
     return save_figure(fig, out_dir, NAME, description=description(cfg))
 
 
@@ -180,12 +199,24 @@ def description(cfg: dict) -> str:
             f"training (test horizon {n_test:g} x the training horizon), mean and min-max "
             f"band over seeds "
             f"{', '.join(str(k) for k in cfg['seeds'])}; (b) running time-averaged test cost "
-            f"of the seed-{BEST_SEED} policies over {cfg['long_episodes']} x the training horizon; "
+            f"of the seed-{BEST_SEED} policies over {cfg['long_episodes']} x the training horizon, "
+            f"with {black_box_words(cfg)}; "
             f"(c) test cost over {cfg['sweep_episodes']} x the training horizon against the pole "
             f"mass, 0.14 to 0.35 kg. Departures from the paper's figure: the cost axes of (a) "
             f"and (b) are logarithmic (ours: the paper's linear axes flatten the LQG line onto "
             f"the axis); (c)'s mass axis is the authors' logit of (m_p - 0.135)/0.22, which "
             f"stretches both ends of the range, where the swept masses cluster.")
+
+
+def black_box_words(cfg: dict) -> str:
+    """The caption's account of (b)'s black-box LSTM: which run, and whether it got below
+    the base cost (the paper: "in cases where LSTM policies converge below the base cost")."""
+    bb = cfg["black_box"]
+    n = len(cfg["seeds"])
+    verdict = (f"{bb['below_base']} of its {n} seeds end below the base cost" if bb["below_base"]
+               else f"none of its {n} seeds ends below the base cost")
+    return (f"the best black-box LSTM of Fig. 13 (learning rate {bb['learning_rate']:g}, seed "
+            f"{bb['seed']}, final test cost {bb['final_test_cost']:.3g}; {verdict})")
 
 
 def normalised_mass(m: np.ndarray) -> np.ndarray:

@@ -116,7 +116,7 @@ def reference(results: dict) -> dict:
 
 def expand(copy: dict) -> dict:
     """A committed copy with the trajectories of the run summaries' seed-2 models, which
-    are single-precision roundings of the trained ones (``cartpole_runs.seed_record``)."""
+    are single-precision roundings of the trained ones (``cartpole_runs.model_record``)."""
     controllers = {}
     for key, _ in COLUMNS:
         policy, theta = runs.summary_model(runs.read_run_summary("paper", key))

@@ -10,12 +10,11 @@ sweep x the cart-pole seeds, with the cart-pole training loop (non-finite update
 skipped and recorded). At the paper scale the sweep follows a reduced protocol
 (``bb_screen_epochs`` of the cart-pole settings; docs/experiments.md): every learning rate
 is trained to epoch 400, and the rate whose best seed scores lowest there
-(:func:`screening_choice`) is trained on to 1600.
+(``cartpole_runs.screening_choice``) is trained on to 1600.
 
 Panels (MLP | LSTM), shared log y: every run's test cost during training as a thin line
 coloured by learning rate, the chosen rate's best run (lowest mean of its last 5 tests)
-thick, the
-Youla-γREN band, Base and LQG (known m_p) dashed. Values above the top (or not finite)
+thick and dark grey (the LSTM's is rolled out in Fig 10b), the Youla-γREN band, Base and LQG (known m_p) dashed. Values above the top (or not finite)
 are drawn at the top and marked.
 
     python -m paper_figures fig13 --scale quick|paper [--plot-only]
@@ -37,26 +36,13 @@ NAME = "fig13_blackbox"
 NOTICE = "reconstruction: no reference code exists; architecture and sweep chosen by us"
 Y_LIMITS = (1.0, 1e6)
 RATE_COLOURS = (WONG[1], WONG[3], WONG[5], WONG[6], WONG[7])   # the palette without [2]
-BEST_OF_LAST = 5
 
 
 def compute(scale: str, cache: Path) -> dict:
-    """Train (or read) the sweep by the scale's protocol (``bb_screen_epochs``): every
-    learning rate to the screening epoch, then the best rate per model on to the full run
-    (:func:`screening_choice`); without a screening epoch every rate runs in full."""
+    """Train (or read) the sweep by the scale's protocol (``cartpole_runs.black_box_sweep``)."""
     t0 = time.perf_counter()
     s = runs.settings(scale)
-    screen = s["bb_screen_epochs"]
-    keys = [runs.bb_key(a, lr) for a in runs.BLACK_BOX for lr in s["bb_learning_rates"]]
-    states = {key: runs.trained(scale, key, cache, until=screen)[1] for key in keys}
-    chosen = {}
-    for arch in runs.BLACK_BOX:
-        rate = screening_choice({lr: states[runs.bb_key(arch, lr)] for lr in s["bb_learning_rates"]},
-                                screen)
-        chosen[arch] = rate
-        if screen is not None:                                     # on to the full run
-            key = runs.bb_key(arch, rate)
-            states[key] = runs.trained(scale, key, cache)[1]
+    states, chosen = runs.black_box_sweep(scale, cache)
     yr = runs.test_curves(scale, ["yr"], cache)
     refs = runs.test_references(scale)
     out = {"test_epochs": yr["test_epochs"], "test_yr": yr["yr"],
@@ -66,34 +52,14 @@ def compute(scale: str, cache: Path) -> dict:
         out[f"epochs_{key}"] = np.array(state.test_epochs)
         out[f"skipped_{key}"] = np.array(state.skipped, dtype=np.int64).reshape(-1, 2)
     return {**out, "wall_seconds": np.array(time.perf_counter() - t0),
-            "config": dict(scale=scale, notice=NOTICE, keys=keys, chosen=chosen,
+            "config": dict(scale=scale, notice=NOTICE, keys=list(states), chosen=chosen,
                            **{k: v for k, v in s.items()})}
-
-
-def screening_choice(states: dict, screen: int | None) -> float:
-    """The learning rate whose best seed has the lowest :func:`best_run` score over the
-    tests up to epoch ``screen`` (all tests when None). ``states``: {rate: TrainState}."""
-    scores = {}
-    for rate, state in states.items():
-        epochs, cost = np.array(state.test_epochs), np.array(state.test_cost)
-        upto = cost if screen is None else cost[epochs <= screen]
-        scores[rate] = best_run(upto)[1]
-    return min(scores, key=scores.get)
 
 
 def reference(results: dict) -> dict:
     """The committed copy of the paper-scale results: every curve, in single precision
     where its values fit (``cartpole_runs.single_curves``)."""
     return runs.single_curves(results)
-
-
-def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:
-    """(seed index, score) of the lowest mean of the last ``last`` tests (our choice);
-    non-finite tests count as +inf. ``curves`` is (n_tests, seeds)."""
-    tail = np.where(np.isfinite(curves[-last:]), curves[-last:], np.inf)
-    score = tail.mean(axis=0)
-    s = int(np.argmin(score))
-    return s, float(score[s])
 
 
 def plot(results: dict, out_dir: Path) -> list[Path]:
@@ -122,11 +88,10 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
                         markersize=units(4), color=colour, alpha=0.6)
         rate = cfg["chosen"][arch]
         key = runs.bb_key(arch, rate)
-        s_best, _ = best_run(results[f"test_{key}"])
-        colour = RATE_COLOURS[list(rates).index(rate)]
+        s_best, _ = runs.best_run(results[f"test_{key}"])
         y = results[f"test_{key}"][:, s_best]
         ax.plot(epochs_axis(results[f"epochs_{key}"]), np.where(np.isfinite(y), np.minimum(y, top), top),
-                color=colour, linewidth=units(2.5), label="best run")
+                color=METHOD_COLOURS["black_box"], linewidth=units(2.5), label="best run")
         band(ax, x, results["test_yr"], METHOD_COLOURS["youla"], label="Youla-$\\gamma$REN",
              linewidth=units(2))
         reference_lines(ax, J_base, J_opt)
@@ -163,11 +128,12 @@ def description(cfg: dict) -> str:
     else:
         protocol = (f"reduced protocol: every learning rate ({rates}) x {n} seeds trained to "
                     f"epoch {cfg['bb_screen_epochs']} (its thin lines end there), then the rate "
-                    f"whose best seed has the lowest mean of its last {BEST_OF_LAST} tests up to "
+                    f"whose best seed has the lowest mean of its last {runs.BEST_OF_LAST} tests up to "
                     f"that epoch trained on to {cfg['epochs']}")
     return (f"Fig. 13 ({cfg['scale']} scale; {NOTICE}): black-box policies on the cart-pole, "
             f"test cost during training; {protocol}. Best rates: {chosen}; the thick line is "
-            f"that rate's best seed (lowest mean of its last {BEST_OF_LAST} tests).")
+            f"that rate's best seed (lowest mean of its last {runs.BEST_OF_LAST} tests), dark grey; "
+            f"the best LSTM's rollouts are in Fig. 10b.")
 
 
 run = figure_runner(NAME, compute, plot, trains=True, reference=reference)

@@ -64,8 +64,8 @@ def wong(i: int) -> tuple[float, float, float]:
 # all of them. Every Youla policy (Youla-REN, Youla-gammaREN) is orange and every
 # Residual policy (Residual-REN, Residual-LSTM, Residual-gammaREN) bluish green; the
 # base controller and the (optimal or time-varying) LQG are drawn dashed
-# (REFERENCE_LINESTYLE). The ablation variants of Fig 12 and the LTI LQGs of Fig 10c
-# get colours that no other method uses; the vermillion WONG[6] and the yellow WONG[7]
+# (REFERENCE_LINESTYLE). The ablation variants of Fig 12, the LTI LQGs of Fig 10c and
+# the best black-box run (Figs 10b, 13) get colours that no other method uses; the vermillion WONG[6] and the yellow WONG[7]
 # are left out, too close to the orange of Youla.
 METHOD_COLOURS: dict[str, tuple[float, float, float]] = {
     "youla": WONG[2],                  # orange
@@ -76,6 +76,7 @@ METHOD_COLOURS: dict[str, tuple[float, float, float]] = {
     "youla_no_filter": WONG[5],        # sky blue (Fig 12)
     "lti_lqg_known": (0.5, 0.0, 0.5),      # purple, dashed (Fig 10c)
     "lti_lqg_nominal": (0.64, 0.64, 0.64),  # grey, dashed (Fig 10c)
+    "black_box": (0.3, 0.3, 0.3),      # dark grey: the best black-box run (Figs 10b, 13)
 }
 REFERENCE_LINESTYLE = "--"             # base controller and LQG references
 

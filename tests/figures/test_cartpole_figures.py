@@ -165,7 +165,7 @@ def test_cost_sums_rejects_empty_noise_chunks():
 
 def test_best_run_counts_non_finite_tests_as_infinite():
     curves = np.array([[5.0, 1.0], [4.0, np.inf], [3.0, 1.0]])
-    assert fig13_blackbox.best_run(curves, last=2) == (0, 3.5)
+    assert cartpole_runs.best_run(curves, last=2) == (0, 3.5)
 
 
 def test_screening_choice_scores_each_rate_by_its_best_seed_up_to_the_screen():
@@ -174,8 +174,8 @@ def test_screening_choice_scores_each_rate_by_its_best_seed_up_to_the_screen():
             self.test_epochs, self.test_cost = [0, 2, 4, 6], cost
     states = {1e-3: State([[9, 9], [9, 2], [9, 2], [9, 9]]),      # best seed: 2, 2 up to 4
               1e-2: State([[9, 9], [3, 9], [3, 9], [0, 0]])}      # 3, 3 up to 4; 0 at 6
-    assert fig13_blackbox.screening_choice(states, screen=4) == 1e-3
-    assert fig13_blackbox.screening_choice(states, screen=None) == 1e-2
+    assert cartpole_runs.screening_choice(states, screen=4) == 1e-3
+    assert cartpole_runs.screening_choice(states, screen=None) == 1e-2
 
 
 def test_fig13_reduced_protocol_continues_only_the_chosen_rates(monkeypatch, tmp_path):
@@ -189,7 +189,7 @@ def test_fig13_reduced_protocol_continues_only_the_chosen_rates(monkeypatch, tmp
             key = cartpole_runs.bb_key(arch, rate)
             assert results[f"epochs_{key}"][-1] == (4 if rate == chosen else 2), key
             states[rate] = cartpole_runs.trained("quick", key, tmp_path, _silent)[1]
-        assert fig13_blackbox.screening_choice(states, screen=2) == chosen
+        assert cartpole_runs.screening_choice(states, screen=2) == chosen
     assert "reduced protocol" in fig13_blackbox.description(results["config"])
     drawn = fig13_blackbox.plot(results, tmp_path / "figs")          # runs of both lengths
     assert [p.suffix for p in drawn] == [".pdf", ".png"]
@@ -210,3 +210,23 @@ def test_cartpole_figure_trains_saves_and_replots(module, tiny, tmp_path):
         from PIL import Image   # matplotlib's own dependency
         assert "reconstruction" in Image.open(replot[1]).info["Description"]
         assert "reconstruction" in res["config"]["notice"]
+
+
+def test_fig10b_rolls_out_the_best_black_box_lstm_of_fig13(tiny, tmp_path):
+    """Fig 10b's black-box line is the chosen LSTM rate's best run (the seed with the lowest
+    mean of its last 5 tests), rolled out on the long test set like the other lines."""
+    results = fig10_cartpole.compute(tiny, tmp_path)
+    bb = results["config"]["black_box"]
+    _, state = cartpole_runs.trained(tiny, bb["key"], tmp_path, _silent)
+    cost = np.array(state.test_cost)
+    tail = np.where(np.isfinite(cost[-5:]), cost[-5:], np.inf).mean(axis=0)
+    index = int(np.argmin(tail))
+    assert bb["seed"] == TINY["seeds"][index]
+    assert bb["final_test_cost"] == cost[-1, index]
+    policy, _, _ = cartpole_runs.initial(tiny, bb["key"])
+    model = fast.prepare_forward(train.select_seed(state.theta, index))[0]
+    data = cp.test_set(cartpole_runs.TEST_SEED, TINY["batch"], TINY["long_episodes"] * TINY["episode"])
+    g = cartpole_runs.rollout_costs(policy, model, data).mean(axis=-1)
+    np.testing.assert_allclose(results["long_bb_lstm"], np.cumsum(g) / np.arange(1, len(g) + 1),
+                               rtol=1e-12)
+    assert "black-box LSTM" in fig10_cartpole.description(results["config"])

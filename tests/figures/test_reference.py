@@ -73,8 +73,9 @@ def test_from_reference_needs_the_paper_scale():
 
 
 def test_cartpole_paper_scale_writes_summaries_and_copies_that_redraw(monkeypatch, tmp_path):
-    """At a tiny 'paper' scale: Figs 10-12 train the five runs, each finished run writes its
-    summary with its seed-2 model, whose stored test cost that model reproduces; each figure
+    """At a tiny 'paper' scale: Figs 10-12 train the five runs and the black-box LSTM, each
+    finished run writes its summary with the model the figures roll out (seed 2; the
+    black-box LSTM's best run), whose stored test cost that model reproduces; each figure
     writes a committed copy, and --from-reference redraws it with an empty cache."""
     monkeypatch.setitem(cartpole_runs.SETTINGS, "paper", TINY_CARTPOLE)
     monkeypatch.setattr(common, "REFERENCE_RESULTS", tmp_path / "results")
@@ -82,14 +83,21 @@ def test_cartpole_paper_scale_writes_summaries_and_copies_that_redraw(monkeypatc
     for module in (fig10_cartpole, fig11_trajectories, fig12_ablation):
         written = module.run("paper", tmp_path / "figs", cache=tmp_path / "cache")
         assert tmp_path / "results" / f"{module.NAME}_paper.npz" in written
-    for key in cartpole_runs.MAIN_ARCHITECTURES:
+    bb = cartpole_runs.bb_key("bb_lstm", TINY_CARTPOLE["bb_learning_rates"][0])
+    for key in cartpole_runs.MAIN_ARCHITECTURES + (bb,):           # Fig 10b rolls out all six
         summary = cartpole_runs.read_run_summary("paper", key)
         assert summary["config"]["epochs_done"] == TINY_CARTPOLE["epochs"]
-        assert summary["theta_seed2"].dtype == np.float32
+        assert summary["model_theta"].dtype == np.float32
         _assert_summary_reproduced(summary)
         # the rounded model is the trained one to single precision
-        np.testing.assert_allclose(summary["seed2_test_cost"], summary["seed2_test_cost_trained"],
+        np.testing.assert_allclose(summary["model_test_cost"], summary["model_test_cost_trained"],
                                    rtol=1e-5)
+        if key != bb:
+            assert int(summary["model_seed"]) == cartpole_runs.BEST_SEED
+    # the black-box LSTM's stored model is its best run (Fig 13's highlighted run)
+    summary = cartpole_runs.read_run_summary("paper", bb)
+    best = cartpole_runs.best_run(summary["test_cost"])[0]
+    assert int(summary["model_seed"]) == TINY_CARTPOLE["seeds"][best]
     # Fig 11's copy keeps no trajectories: they are rolled out again from the summaries'
     # (rounded) seed-2 models, and agree with the trained models' to rounding
     copy = common.load_results(tmp_path / "results" / "fig11_trajectories_paper.npz")
@@ -138,7 +146,7 @@ def test_committed_run_summary_loads_and_its_model_reproduces_its_test_cost(path
     assert summary["train_loss"].shape == (cfg["epochs_done"], seeds)
     assert summary["test_epochs"][-1] == cfg["epochs_done"]
     np.testing.assert_allclose(summary["test_cost"][-1], summary["final_test_cost"], rtol=1e-6)
-    if "theta_seed2" in summary:
+    if "model_theta" in summary:
         _assert_summary_reproduced(summary)
 
 
