@@ -21,7 +21,9 @@ REPO = Path(__file__).resolve().parents[2]
 REFERENCE = REPO / "paper_figures" / "reference"
 COMMITTED = sorted((REFERENCE / "results").glob("*_paper.npz"))
 SUMMARIES = sorted((REFERENCE / "runs").glob("paper_*.npz"))
-BUDGET_BYTES = 3_000_000          # runs/ + results/: about 3 MB in all
+# runs/ + results/: about 3.6 MB when every paper-scale run is in, 2.2 MB of it the six
+# rolled-out cart-pole models in single precision (docs/reproduction.md, the folder's budget)
+BUDGET_BYTES = 3_800_000
 
 TINY8 = dict(fig08_doyle.SETTINGS["quick"], epochs=8, batch=4, window=50, episode=100,
              checkpoints=(2, 4), panel_epochs=(2, 4, 8), ref_batch=4, test_batch=3, average=2)
