@@ -194,20 +194,19 @@ def _saved_epoch(path: Path) -> int:
         return int(z["epoch"])
 
 
-def rolled_out_seed(scale: str, key: str, state: train.TrainState) -> int:
-    """The seed id of the model the figures roll out of a run: seed 2 for the five
-    architectures (the authors' "particular policies"), the best run (:func:`best_run`)
-    for a black-box run (Fig 13's highlighted run, whose rollouts Fig 10b shows)."""
-    seeds = settings(scale)["seeds"]
+def rolled_out_index(scale: str, key: str, state: train.TrainState) -> int:
+    """Where in the ensemble (an index into the scale's seeds) the model the figures roll
+    out of a run sits: seed 2 for the five architectures (the authors' "particular
+    policies"), the best run (:func:`best_run`) for a black-box run (Fig 13's highlighted
+    run, whose rollouts Fig 10b shows)."""
     if parse_key(key)[0] in BLACK_BOX:
-        return seeds[best_run(np.array(state.test_cost))[0]]
-    return BEST_SEED
+        return best_run(np.array(state.test_cost))[0]
+    return list(settings(scale)["seeds"]).index(BEST_SEED)
 
 
 def rolled_out_model(scale: str, key: str, state: train.TrainState) -> Any:
-    """The parameters of that model (:func:`rolled_out_seed`), taken from the ensemble."""
-    seed = rolled_out_seed(scale, key, state)
-    return train.select_seed(state.theta, list(settings(scale)["seeds"]).index(seed))
+    """The parameters of that model (:func:`rolled_out_index`), taken from the ensemble."""
+    return train.select_seed(state.theta, rolled_out_index(scale, key, state))
 
 
 def best_run(curves: np.ndarray, last: int = BEST_OF_LAST) -> tuple[int, float]:
@@ -241,8 +240,6 @@ def black_box_sweep(scale: str, cache: Path | str | None = None, architectures=B
     screen = s["bb_screen_epochs"]
     states, chosen = {}, {}
     for arch in architectures:
-        if arch not in BLACK_BOX:
-            raise ValueError(f"not a black-box architecture: {arch!r} (expected one of {BLACK_BOX})")
         by_rate = {lr: trained(scale, bb_key(arch, lr), cache, progress, until=screen)[1]
                    for lr in s["bb_learning_rates"]}
         rate = chosen[arch] = screening_choice(by_rate, screen)
@@ -263,7 +260,7 @@ SWEEP_CONTROLLERS = ("base", "lti_lqg_nominal", "yr", "lr", "nf", "fr", "fl", "t
 def best_controller(scale: str, key: str, cache: Path | str | None = None,
                     progress=print) -> tuple[cl.Policy, Any]:
     """(policy, prepared model) of the model the figures roll out of a trained run
-    (:func:`rolled_out_seed`; training it first if needed)."""
+    (:func:`rolled_out_index`; training it first if needed)."""
     policy, state = trained(scale, key, cache, progress)
     return policy, fast.prepare_forward(rolled_out_model(scale, key, state))[0]
 
@@ -556,7 +553,7 @@ def read_run_summary(scale: str, key: str, source: Path | str | None = None) -> 
 
 
 def model_record(scale: str, key: str, policy: cl.Policy, state: train.TrainState) -> dict:
-    """The model the figures roll out of a finished run (:func:`rolled_out_seed`), as
+    """The model the figures roll out of a finished run (:func:`rolled_out_index`), as
     the summary keeps it.
 
     ``model_seed``: its seed id. ``model_theta``: its direct parameters
@@ -566,10 +563,11 @@ def model_record(scale: str, key: str, policy: cl.Policy, state: train.TrainStat
     time-averaged test cost of the rounded model, which :func:`reproduce_seed`
     recomputes; ``model_test_cost_trained``: that of the trained model (the two differ
     at single-precision rounding)."""
-    model = rolled_out_model(scale, key, state)
+    index = rolled_out_index(scale, key, state)
+    model = train.select_seed(state.theta, index)
     flat = tree.flatten(model).astype(np.float32)
     s = settings(scale)
-    return {"model_seed": np.array(rolled_out_seed(scale, key, state)),
+    return {"model_seed": np.array(s["seeds"][index]),
             "model_theta": flat,
             "model_test_cost": _test_cost_of(s, policy, tree.unflatten(model, flat)),
             "model_test_cost_trained": _test_cost_of(s, policy, model)}

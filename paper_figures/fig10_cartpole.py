@@ -61,8 +61,8 @@ def compute(scale: str, cache: Path) -> dict:
     bb = runs.bb_key("bb_lstm", chosen["bb_lstm"])
     long = runs.long_rollouts(scale, ("yr", "fl", bb), cache)
     long["bb_lstm"] = long.pop(bb)
+    bb_index = runs.rolled_out_index(scale, bb, states[bb])
     bb_cost = np.array(states[bb].test_cost)[-1]
-    bb_seed = runs.rolled_out_seed(scale, bb, states[bb])
     # the six plotted controllers; docs/experiments.md lists three more (lr, nf, fr),
     # not plotted
     sweep = runs.mass_sweep(scale, tuple(SWEEP_STYLE), cache=cache)
@@ -74,8 +74,9 @@ def compute(scale: str, cache: Path) -> dict:
         "wall_seconds": np.array(time.perf_counter() - t0),
         "config": dict(scale=scale, **{k: v for k, v in s.items()},
                        controllers=list(SWEEP_STYLE),
-                       black_box=dict(key=bb, learning_rate=chosen["bb_lstm"], seed=bb_seed,
-                                      final_test_cost=float(bb_cost[list(s["seeds"]).index(bb_seed)]),
+                       black_box=dict(key=bb, learning_rate=chosen["bb_lstm"],
+                                      seed=s["seeds"][bb_index],
+                                      final_test_cost=float(bb_cost[bb_index]),
                                       below_base=int((bb_cost < refs["J_base"]).sum()))),
     }
 
@@ -155,8 +156,8 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
         ax_b.plot(long_axis(results), results[f"long_{key}"], linewidth=units(2),
                   **SWEEP_STYLE[key])
     # the best black-box LSTM (unstable costs leave the axis at the top)
-    ax_b.plot(long_axis(results), clipped(results["long_bb_lstm"], ylim[1]),
-              linewidth=units(2), **BLACK_BOX_STYLE)
+    black_box_line, = ax_b.plot(long_axis(results), clipped(results["long_bb_lstm"], ylim[1]),
+                                linewidth=units(2), **BLACK_BOX_STYLE)
     ax_b.set_xlim(0, n_h)
     ax_b.set_yscale("log")
     ax_b.set_ylim(*ylim)
@@ -182,11 +183,10 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     ax_c.set_title("(c) Sensitivity to model uncertainty "
                    f"({cfg['sweep_episodes']}$\\times$ horizon)")
     ax_c.yaxis.set_minor_locator(plt.NullLocator())
-    # one legend for all three panels: (a) and (b) draw the first four entries
+    # one legend for all three panels: (a) and (b) draw the first four entries, (b) the last
     handles, labels = ax_c.get_legend_handles_labels()
-    extra = ax_b.get_legend_handles_labels()
-    handles.append(extra[0][-1])
-    labels.append(extra[1][-1])
+    handles.append(black_box_line)
+    labels.append(BLACK_BOX_STYLE["label"])
     fig.legend(handles, labels, loc="outside lower center", ncol=(len(labels) + 1) // 2,
                frameon=False)
     return save_figure(fig, out_dir, NAME, description=description(cfg))

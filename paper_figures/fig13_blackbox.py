@@ -14,8 +14,9 @@ is trained to epoch 400, and the rate whose best seed scores lowest there
 
 Panels (MLP | LSTM), shared log y: every run's test cost during training as a thin line
 coloured by learning rate, the chosen rate's best run (lowest mean of its last 5 tests)
-thick and dark grey (the LSTM's is rolled out in Fig 10b), the Youla-γREN band, Base and LQG (known m_p) dashed. Values above the top (or not finite)
-are drawn at the top and marked.
+thick and dark grey (the LSTM's is rolled out in Fig 10b), the Youla-γREN band, Base and
+LQG (known m_p) dashed. Values above the top (or not finite) are drawn at the top and
+marked.
 
     python -m paper_figures fig13 --scale quick|paper [--plot-only]
 """

@@ -65,8 +65,8 @@ def wong(i: int) -> tuple[float, float, float]:
 # Residual policy (Residual-REN, Residual-LSTM, Residual-gammaREN) bluish green; the
 # base controller and the (optimal or time-varying) LQG are drawn dashed
 # (REFERENCE_LINESTYLE). The ablation variants of Fig 12, the LTI LQGs of Fig 10c and
-# the best black-box run (Figs 10b, 13) get colours that no other method uses; the vermillion WONG[6] and the yellow WONG[7]
-# are left out, too close to the orange of Youla.
+# the best black-box run (Figs 10b, 13) get colours that no other method uses; the
+# vermillion WONG[6] and the yellow WONG[7] are left out, too close to the orange of Youla.
 METHOD_COLOURS: dict[str, tuple[float, float, float]] = {
     "youla": WONG[2],                  # orange
     "residual": WONG[3],               # bluish green
