@@ -30,13 +30,13 @@ import numpy as np
 from . import cartpole_runs as runs
 from .common import band, figure_main, figure_runner
 from .fig10_cartpole import LQG_LABEL, epochs_axis, reference_lines
-from .style import (CARTPOLE_FONT_SIZE_UNITS, METHOD_COLOURS, WONG, apply_style, figsize,
+from .style import (CARTPOLE_FONT_SIZE_UNITS, METHOD_COLOURS, apply_style, figsize,
                     save_figure, units)
 
 NAME = "fig13_blackbox"
 NOTICE = "reconstruction: no reference code exists; architecture and sweep chosen by us"
 Y_LIMITS = (1.0, 1e6)
-RATE_COLOURS = (WONG[1], WONG[3], WONG[5], WONG[6], WONG[7])   # the palette without [2]
+RATE_COLOURMAP = "viridis"   # learning rates are ordered: the larger the rate, the darker
 
 
 def compute(scale: str, cache: Path) -> dict:
@@ -63,6 +63,13 @@ def reference(results: dict) -> dict:
     return runs.single_curves(results)
 
 
+def rate_colours(n: int) -> list[tuple]:
+    """n colours of ``RATE_COLOURMAP`` for the learning rates in increasing order, the largest
+    darkest (its runs are the ones that get below base), none as light as the map's yellow end."""
+    import matplotlib
+    return [tuple(c) for c in matplotlib.colormaps[RATE_COLOURMAP](np.linspace(0.8, 0.0, n))]
+
+
 def plot(results: dict, out_dir: Path) -> list[Path]:
     apply_style(font_size_units=CARTPOLE_FONT_SIZE_UNITS)
     import matplotlib.pyplot as plt
@@ -72,18 +79,18 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     J_base, J_opt = float(results["J_base"]), float(results["J_opt"])
     x = epochs_axis(results["test_epochs"])
     top = Y_LIMITS[1]
-    fig = plt.figure(figsize=figsize(900, 470))
-    grid = fig.add_gridspec(2, 2, height_ratios=[1, 0.45])
+    fig = plt.figure(figsize=figsize(900, 530))
+    grid = fig.add_gridspec(2, 2, height_ratios=[1, 0.62])   # the legend (3 rows) above the notice
     axes = [fig.add_subplot(grid[0, 0])]
     axes.append(fig.add_subplot(grid[0, 1], sharey=axes[0]))
     for ax, arch in zip(axes, runs.BLACK_BOX):
-        for rate, colour in zip(rates, RATE_COLOURS):
+        for rate, colour in zip(rates, rate_colours(len(rates))):
             key = runs.bb_key(arch, rate)
             Y, xk = results[f"test_{key}"], epochs_axis(results[f"epochs_{key}"])
             for s in range(Y.shape[1]):
                 y = Y[:, s]
                 over = ~np.isfinite(y) | (y > top)
-                ax.plot(xk, np.where(over, top, y), color=colour, alpha=0.4,
+                ax.plot(xk, np.where(over, top, y), color=colour, alpha=0.6,
                         linewidth=units(1), label=f"$\\eta_0$ = {rate:g}" if s == 0 else None)
                 ax.plot(xk[over], np.full(over.sum(), top), linestyle="none", marker="^",
                         markersize=units(4), color=colour, alpha=0.6)
