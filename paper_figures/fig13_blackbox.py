@@ -36,6 +36,7 @@ from .style import (CARTPOLE_FONT_SIZE_UNITS, METHOD_COLOURS, apply_style, figsi
 NAME = "fig13_blackbox"
 NOTICE = "reconstruction: no reference code exists; architecture and sweep chosen by us"
 Y_LIMITS = (1.0, 1e6)
+LEGEND_COLUMNS = 4
 RATE_COLOURMAP = "viridis"   # learning rates are ordered: the larger the rate, the darker
 
 
@@ -79,8 +80,15 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     J_base, J_opt = float(results["J_base"]), float(results["J_opt"])
     x = epochs_axis(results["test_epochs"])
     top = Y_LIMITS[1]
-    fig = plt.figure(figsize=figsize(900, 530))
-    grid = fig.add_gridspec(2, 2, height_ratios=[1, 0.62])   # the legend (3 rows) above the notice
+    screen = cfg["bb_screen_epochs"]
+    protocol = ("" if screen is None else f"\nEvery rate trained to epoch {screen} (its thin lines "
+                f"end there); the best rate per model trained on to {cfg['epochs']}.")
+    # below the panels: the legend (a line per rate, the best run, Youla, Base, LQG; four
+    # columns) above the notice, the space sized to their rows (panels 324 units high)
+    legend_rows = -(-(len(rates) + 4) // LEGEND_COLUMNS)
+    foot_height = 0.15 * legend_rows + 0.085 * (1 + protocol.count("\n"))
+    fig = plt.figure(figsize=figsize(900, 324 * (1 + foot_height)))
+    grid = fig.add_gridspec(2, 2, height_ratios=[1, foot_height])
     axes = [fig.add_subplot(grid[0, 0])]
     axes.append(fig.add_subplot(grid[0, 1], sharey=axes[0]))
     for ax, arch in zip(axes, runs.BLACK_BOX):
@@ -115,10 +123,7 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     foot = fig.add_subplot(grid[1, :])
     foot.axis("off")
     handles, labels = axes[1].get_legend_handles_labels()
-    foot.legend(handles, labels, loc="upper center", ncol=4, frameon=False)
-    screen = cfg["bb_screen_epochs"]
-    protocol = ("" if screen is None else f"\nEvery rate trained to epoch {screen} (its thin lines "
-                f"end there); the best rate per model trained on to {cfg['epochs']}.")
+    foot.legend(handles, labels, loc="upper center", ncol=LEGEND_COLUMNS, frameon=False)
     foot.text(0.5, 0.0, f"Fig. 13, {NOTICE}.{protocol}", ha="center", va="bottom",
               fontsize="small", style="italic", transform=foot.transAxes)
     assert LQG_LABEL in labels
