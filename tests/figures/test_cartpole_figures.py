@@ -230,3 +230,40 @@ def test_fig10b_rolls_out_the_best_black_box_lstm_of_fig13(tiny, tmp_path):
     np.testing.assert_allclose(results["long_bb_lstm"], np.cumsum(g) / np.arange(1, len(g) + 1),
                                rtol=1e-12)
     assert "black-box LSTM" in fig10_cartpole.description(results["config"])
+
+
+@pytest.mark.parametrize("rates, screen", [((1e-3, 1e-2), None),
+                                           ((1e-4, 3e-4, 1e-3, 3e-3, 1e-2), 400)])
+def test_fig13_legend_clears_the_notice_and_the_panels(monkeypatch, tmp_path, rates, screen):
+    """The legend below the panels (a line per rate) never covers the notice or the
+    panels' tick labels, with the quick scale's two rates and the paper's five."""
+    seeds, epochs = (0, 1, 2), 40
+    test_epochs = np.arange(0, epochs + 1, 5)
+    curve = np.geomspace(1e8, 20.0, test_epochs.size)[:, None] * np.ones(len(seeds))
+    results = {"test_epochs": test_epochs, "test_yr": curve / 2, "J_base": np.array(386.7),
+               "J_opt": np.array(1.73)}
+    for arch in cartpole_runs.BLACK_BOX:
+        for rate in rates:
+            key = cartpole_runs.bb_key(arch, rate)
+            results[f"test_{key}"], results[f"epochs_{key}"] = curve, test_epochs
+    results["config"] = dict(scale="paper", bb_learning_rates=rates, bb_screen_epochs=screen,
+                             epochs=epochs, seeds=seeds,
+                             chosen={arch: rates[-1] for arch in cartpole_runs.BLACK_BOX})
+    drawn = {}
+    real_save = fig13_blackbox.save_figure
+
+    def keep(fig, *args, **kwargs):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        foot = fig.axes[-1]
+        drawn["legend"] = foot.get_legend().get_window_extent(renderer)
+        drawn["notice"] = foot.texts[0].get_window_extent(renderer)
+        drawn["panels"] = [ax.get_tightbbox(renderer) for ax in fig.axes[:-1]]
+        return real_save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(fig13_blackbox, "save_figure", keep)
+    fig13_blackbox.plot(results, tmp_path)
+    legend, notice = drawn["legend"], drawn["notice"]
+    assert legend.y0 > notice.y1, (legend, notice)
+    for panel in drawn["panels"]:
+        assert panel.y0 > legend.y1, (panel, legend)
