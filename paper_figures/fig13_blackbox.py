@@ -16,7 +16,7 @@ Panels (MLP | LSTM), shared log y: every run's test cost during training as a th
 coloured by learning rate, the chosen rate's best run (lowest mean of its last 5 tests)
 thick and dark grey (the LSTM's is rolled out in Fig 10b), the Youla-γREN band, Base and
 LQG (known m_p) dashed. Values above the top (or not finite) are drawn at the top and
-marked.
+marked; a panel whose every run stays above the top at every test says so.
 
     python -m paper_figures fig13 --scale quick|paper [--plot-only]
 """
@@ -71,6 +71,14 @@ def rate_colours(n: int) -> list[tuple]:
     return [tuple(c) for c in matplotlib.colormaps[RATE_COLOURMAP](np.linspace(0.8, 0.0, n))]
 
 
+def above_top_note(lowest: float, top: float) -> str:
+    """The note in a panel whose every run stays above the top at every test."""
+    exponent = int(round(np.log10(top)))
+    mantissa, power = f"{lowest:.1e}".split("e")
+    return (f"every run above $10^{{{exponent}}}$ at every test\n"
+            f"(lowest ${mantissa} \\times 10^{{{int(power)}}}$), drawn on the top edge")
+
+
 def plot(results: dict, out_dir: Path) -> list[Path]:
     apply_style(font_size_units=CARTPOLE_FONT_SIZE_UNITS)
     import matplotlib.pyplot as plt
@@ -92,9 +100,11 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     axes = [fig.add_subplot(grid[0, 0])]
     axes.append(fig.add_subplot(grid[0, 1], sharey=axes[0]))
     for ax, arch in zip(axes, runs.BLACK_BOX):
+        lowest = np.inf
         for rate, colour in zip(rates, rate_colours(len(rates))):
             key = runs.bb_key(arch, rate)
             Y, xk = results[f"test_{key}"], epochs_axis(results[f"epochs_{key}"])
+            lowest = min(lowest, np.min(np.where(np.isfinite(Y), Y, np.inf)))
             for s in range(Y.shape[1]):
                 y = Y[:, s]
                 over = ~np.isfinite(y) | (y > top)
@@ -111,6 +121,9 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
         band(ax, x, results["test_yr"], METHOD_COLOURS["youla"], label="Youla-$\\gamma$REN",
              linewidth=units(2))
         reference_lines(ax, J_base, J_opt)
+        if lowest > top:   # an empty panel is a finding: say so where the reader looks
+            ax.text(0.5, 0.9, above_top_note(lowest, top), ha="center", va="top",
+                    fontsize="small", transform=ax.transAxes)
         ax.set_yscale("log")
         ax.set_ylim(*Y_LIMITS)
         ax.set_xlim(0, cfg["epochs"])

@@ -232,23 +232,54 @@ def test_fig10b_rolls_out_the_best_black_box_lstm_of_fig13(tiny, tmp_path):
     assert "black-box LSTM" in fig10_cartpole.description(results["config"])
 
 
+def _fig13_results(rates, screen, curve, seeds=(0, 1, 2), epochs=40):
+    """Fig 13's results with every run of both models on the test-cost curve curve(n_tests)."""
+    test_epochs = np.arange(0, epochs + 1, 5)
+    Y = curve(test_epochs.size)[:, None] * np.ones(len(seeds))
+    results = {"test_epochs": test_epochs, "test_yr": np.geomspace(300.0, 10.0, test_epochs.size)[:, None]
+               * np.ones(len(seeds)), "J_base": np.array(386.7), "J_opt": np.array(1.73)}
+    for arch in cartpole_runs.BLACK_BOX:
+        for rate in rates:
+            key = cartpole_runs.bb_key(arch, rate)
+            results[f"test_{key}"], results[f"epochs_{key}"] = Y, test_epochs
+    results["config"] = dict(scale="paper", bb_learning_rates=rates, bb_screen_epochs=screen,
+                             epochs=epochs, seeds=seeds,
+                             chosen={arch: rates[-1] for arch in cartpole_runs.BLACK_BOX})
+    return results
+
+
+def _panel_texts(monkeypatch, results, tmp_path):
+    """The texts written inside each of Fig 13's two panels."""
+    texts = []
+    real_save = fig13_blackbox.save_figure
+
+    def keep(fig, *args, **kwargs):
+        texts.extend([t.get_text() for t in ax.texts] for ax in fig.axes[:2])
+        return real_save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(fig13_blackbox, "save_figure", keep)
+    fig13_blackbox.plot(results, tmp_path)
+    return texts
+
+
+def test_fig13_says_so_when_every_run_stays_above_the_top(monkeypatch, tmp_path):
+    """A panel whose every run is above the y-range at every test (all drawn on the top edge)
+    carries a note giving the lowest test cost; a panel with a run inside the range has none."""
+    lowest = 2.345e7
+    results = _fig13_results((1e-3, 1e-2), None, lambda n: np.geomspace(1e12, lowest, n))
+    texts = _panel_texts(monkeypatch, results, tmp_path)
+    assert all(len(t) == 1 and "every run above $10^{6}$" in t[0] for t in texts), texts
+    assert all(r"$2.3 \times 10^{7}$" in t[0] for t in texts), texts
+    results = _fig13_results((1e-3, 1e-2), None, lambda n: np.geomspace(1e12, 50.0, n))
+    assert _panel_texts(monkeypatch, results, tmp_path / "b") == [[], []]
+
+
 @pytest.mark.parametrize("rates, screen", [((1e-3, 1e-2), None),
                                            ((1e-4, 3e-4, 1e-3, 3e-3, 1e-2), 400)])
 def test_fig13_legend_clears_the_notice_and_the_panels(monkeypatch, tmp_path, rates, screen):
     """The legend below the panels (a line per rate) never covers the notice or the
     panels' tick labels, with the quick scale's two rates and the paper's five."""
-    seeds, epochs = (0, 1, 2), 40
-    test_epochs = np.arange(0, epochs + 1, 5)
-    curve = np.geomspace(1e8, 20.0, test_epochs.size)[:, None] * np.ones(len(seeds))
-    results = {"test_epochs": test_epochs, "test_yr": curve / 2, "J_base": np.array(386.7),
-               "J_opt": np.array(1.73)}
-    for arch in cartpole_runs.BLACK_BOX:
-        for rate in rates:
-            key = cartpole_runs.bb_key(arch, rate)
-            results[f"test_{key}"], results[f"epochs_{key}"] = curve, test_epochs
-    results["config"] = dict(scale="paper", bb_learning_rates=rates, bb_screen_epochs=screen,
-                             epochs=epochs, seeds=seeds,
-                             chosen={arch: rates[-1] for arch in cartpole_runs.BLACK_BOX})
+    results = _fig13_results(rates, screen, lambda n: np.geomspace(1e8, 20.0, n))
     drawn = {}
     real_save = fig13_blackbox.save_figure
 

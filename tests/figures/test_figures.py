@@ -78,10 +78,10 @@ def test_every_method_has_one_colour_in_every_figure():
 REFERENCE_DIR = Path(common.__file__).resolve().parent / "reference"
 
 
-@pytest.mark.parametrize("name", [n for n in registry.FIGURES if n not in ("fig13", "tables")])
+@pytest.mark.parametrize("name", [n for n in registry.FIGURES if n != "tables"])
 def test_every_figure_has_a_small_reference_png(name):
-    """paper_figures/reference/ holds a PNG per figure (Fig 13 is not drawn at paper scale):
-    <module>.png for the diagrams and Fig 3, <module>_paper.png for Figs 7-12."""
+    """paper_figures/reference/ holds a PNG per figure: <module>.png for the diagrams and
+    Fig 3, <module>_paper.png for Figs 7-13."""
     module = registry.FIGURES[name].rsplit(".", 1)[1]
     found = [p for p in (REFERENCE_DIR / f"{module}.png", REFERENCE_DIR / f"{module}_paper.png")
              if p.exists()]
