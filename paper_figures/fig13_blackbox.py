@@ -92,9 +92,11 @@ def plot(results: dict, out_dir: Path) -> list[Path]:
     protocol = ("" if screen is None else f"\nEvery rate trained to epoch {screen} (its thin lines "
                 f"end there); the best rate per model trained on to {cfg['epochs']}.")
     # below the panels: the legend (a line per rate, the best run, Youla, Base, LQG; four
-    # columns) above the notice, the space sized to their rows (panels 324 units high)
+    # columns) above the notice, the space sized to their rows (panels 324 units high; a
+    # legend row takes 0.1 of it, a notice line 0.05, the margins 0.135: measured, so that
+    # 1-4 legend rows leave the same few points between the legend and the notice)
     legend_rows = -(-(len(rates) + 4) // LEGEND_COLUMNS)
-    foot_height = 0.15 * legend_rows + 0.085 * (1 + protocol.count("\n"))
+    foot_height = 0.135 + 0.1 * legend_rows + 0.05 * (1 + protocol.count("\n"))
     fig = plt.figure(figsize=figsize(900, 324 * (1 + foot_height)))
     grid = fig.add_gridspec(2, 2, height_ratios=[1, foot_height])
     axes = [fig.add_subplot(grid[0, 0])]

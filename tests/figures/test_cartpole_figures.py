@@ -278,7 +278,8 @@ def test_fig13_says_so_when_every_run_stays_above_the_top(monkeypatch, tmp_path)
                                            ((1e-4, 3e-4, 1e-3, 3e-3, 1e-2), 400)])
 def test_fig13_legend_clears_the_notice_and_the_panels(monkeypatch, tmp_path, rates, screen):
     """The legend below the panels (a line per rate) never covers the notice or the
-    panels' tick labels, with the quick scale's two rates and the paper's five."""
+    panels' tick labels, with the quick scale's two rates and the paper's five, and leaves
+    no blank band above the notice (less than one of its lines)."""
     results = _fig13_results(rates, screen, lambda n: np.geomspace(1e8, 20.0, n))
     drawn = {}
     real_save = fig13_blackbox.save_figure
@@ -296,5 +297,7 @@ def test_fig13_legend_clears_the_notice_and_the_panels(monkeypatch, tmp_path, ra
     fig13_blackbox.plot(results, tmp_path)
     legend, notice = drawn["legend"], drawn["notice"]
     assert legend.y0 > notice.y1, (legend, notice)
+    notice_line = notice.height / (1 + (screen is not None))
+    assert legend.y0 - notice.y1 < notice_line, (legend, notice)
     for panel in drawn["panels"]:
         assert panel.y0 > legend.y1, (panel, legend)
