@@ -124,13 +124,32 @@ def _assert_summary_reproduced(summary):
         np.testing.assert_allclose(recomputed, stored, rtol=1e-9, atol=0, err_msg=label)
 
 
+def _assert_drawn_from_the_shipped_runs(results):
+    """A cart-pole figure's copy holds the same test-cost curves (test_<key>, at the same
+    epochs) as the committed summary of each run it draws, and Fig 10b's black-box line
+    is the run whose model that summary stores."""
+    keys = [k.removeprefix("test_") for k in results if k.startswith("test_") and k != "test_epochs"]
+    for key in keys:
+        summary = cartpole_runs.read_run_summary("paper", key)
+        epochs = results.get(f"epochs_{key}", results["test_epochs"])
+        np.testing.assert_array_equal(epochs, summary["test_epochs"], err_msg=key)
+        np.testing.assert_array_equal(results[f"test_{key}"], summary["test_cost"], err_msg=key)
+    black_box = results["config"].get("black_box")
+    if black_box is not None:
+        summary = cartpole_runs.read_run_summary("paper", black_box["key"])
+        assert black_box["seed"] == summary["model_seed"]
+        index = summary["config"]["seeds"].index(black_box["seed"])
+        assert black_box["final_test_cost"] == summary["final_test_cost"][index]
+
+
 @pytest.mark.parametrize("path", COMMITTED, ids=[p.name for p in COMMITTED])
 def test_committed_reference_reproduces_its_final_costs(path):
     name = path.name.removesuffix("_paper.npz")
     module = importlib.import_module(f"paper_figures.{name}")
     results = common.load_results(path)
-    if not hasattr(module, "reproduce"):         # Figs 10-12: their models are in runs/
+    if not hasattr(module, "reproduce"):         # Figs 10-13: their models are in runs/
         assert results["config"]["scale"] == "paper"
+        _assert_drawn_from_the_shipped_runs(results)
         return
     # Fig 8: the last panel epoch only (every epoch: the tiny test above)
     epochs = (results["config"]["panel_epochs"][-1],) if name == "fig08_doyle" else None
