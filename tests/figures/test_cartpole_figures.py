@@ -248,18 +248,24 @@ def _fig13_results(rates, screen, curve, seeds=(0, 1, 2), epochs=40):
     return results
 
 
-def _panel_texts(monkeypatch, results, tmp_path):
-    """The texts written inside each of Fig 13's two panels."""
-    texts = []
+def _draw_fig13(monkeypatch, results, tmp_path, inspect):
+    """Draw Fig 13 and return inspect(fig), called on the finished figure as it is saved."""
+    seen = []
     real_save = fig13_blackbox.save_figure
 
     def keep(fig, *args, **kwargs):
-        texts.extend([t.get_text() for t in ax.texts] for ax in fig.axes[:2])
+        seen.append(inspect(fig))
         return real_save(fig, *args, **kwargs)
 
     monkeypatch.setattr(fig13_blackbox, "save_figure", keep)
     fig13_blackbox.plot(results, tmp_path)
-    return texts
+    return seen[0]
+
+
+def _panel_texts(monkeypatch, results, tmp_path):
+    """The texts written inside each of Fig 13's two panels."""
+    return _draw_fig13(monkeypatch, results, tmp_path,
+                       lambda fig: [[t.get_text() for t in ax.texts] for ax in fig.axes[:2]])
 
 
 def test_fig13_says_so_when_every_run_stays_above_the_top(monkeypatch, tmp_path):
@@ -281,23 +287,18 @@ def test_fig13_legend_clears_the_notice_and_the_panels(monkeypatch, tmp_path, ra
     panels' tick labels, with the quick scale's two rates and the paper's five, and leaves
     no blank band above the notice (less than one of its lines)."""
     results = _fig13_results(rates, screen, lambda n: np.geomspace(1e8, 20.0, n))
-    drawn = {}
-    real_save = fig13_blackbox.save_figure
 
-    def keep(fig, *args, **kwargs):
+    def boxes(fig):
         fig.canvas.draw()
         renderer = fig.canvas.get_renderer()
         foot = fig.axes[-1]
-        drawn["legend"] = foot.get_legend().get_window_extent(renderer)
-        drawn["notice"] = foot.texts[0].get_window_extent(renderer)
-        drawn["panels"] = [ax.get_tightbbox(renderer) for ax in fig.axes[:-1]]
-        return real_save(fig, *args, **kwargs)
+        return (foot.get_legend().get_window_extent(renderer),
+                foot.texts[0].get_window_extent(renderer),
+                [ax.get_tightbbox(renderer) for ax in fig.axes[:-1]])
 
-    monkeypatch.setattr(fig13_blackbox, "save_figure", keep)
-    fig13_blackbox.plot(results, tmp_path)
-    legend, notice = drawn["legend"], drawn["notice"]
+    legend, notice, panels = _draw_fig13(monkeypatch, results, tmp_path, boxes)
     assert legend.y0 > notice.y1, (legend, notice)
     notice_line = notice.height / (1 + (screen is not None))
     assert legend.y0 - notice.y1 < notice_line, (legend, notice)
-    for panel in drawn["panels"]:
+    for panel in panels:
         assert panel.y0 > legend.y1, (panel, legend)
